@@ -221,3 +221,14 @@ def test_a_hold_lasts_until_the_robot_turns_away_or_max_hold() -> None:
         w.advance(0.2)
     wins = w.hand_windows()
     assert wins["hold2"][1] - wins["hold2"][0] == pytest.approx(1.5, abs=0.01)
+
+
+def test_a_surrounded_object_is_reached_from_a_little_higher() -> None:
+    """S2's prism sits between four objects: no path at the lowest height, one 1.5–3 cm higher."""
+    w = _world("S2")
+    plan = w.plan_hand(0, HandScript())
+    assert 0.0 < plan.gap_m <= 0.005
+    assert plan.hover[2] > HandScript().clearance_m - w.hand_spec.lowest_z() + 0.01
+    pose = w._pose_hand_scratch(plan.hover, plan.quat)
+    others = np.concatenate([w.obj_geoms[k] for k in range(1, w.n_objects)])
+    assert w._hand_distances(pose, others) >= 0.01

@@ -661,53 +661,63 @@ class DRDWorld:
             cands = near + opp + [best + math.radians(k) for k in steps if abs(k) > 30 and abs(k) < 150]
         else:
             cands = [-0.5 * math.pi + jitter + math.radians(k) for k in steps]
-        for i, th in enumerate(cands):
-            u = np.array([math.cos(th), math.sin(th), 0.0])
-            quat = _yaw_quat(th)
-            up = np.array([0.0, 0.0, h])
+        # auto height: the base height first (every direction), then 1.5 and 3 cm higher over low neighbours
+        heights = [h] if user_height else [h, h + 0.015, h + 0.03]
+        n_checked = 0
+        for level, hh in enumerate(heights):
+            for th in cands:
+                n_checked += 1
+                plan = self._try_hand_path(target, th, c, hh, tgt_geoms, others, table, script,
+                                           strict=user_height or script.approach_deg is not None, first=level == 0)
+                if plan is not None:
+                    plan.checked_directions = n_checked
+                    plan.aim = None if aim is None else c[:2].copy()
+                    return plan
+        raise ConfigError(f"no collision-free hand approach to object {target} "
+                          f"({self.layout.object_names()[target]}) in scene {self.layout.scene_id}")
 
-            def dist_at(s: float) -> float:
-                return self._hand_distances(self._pose_hand_scratch(c - u * s + up, quat), tgt_geoms)
+    def _try_hand_path(self, target: int, th: float, c: np.ndarray, h: float, tgt_geoms: np.ndarray,
+                       others: np.ndarray, table: np.ndarray, script: HandScript, strict: bool,
+                       first: bool) -> HandPlan | None:
+        """One candidate of :meth:`plan_hand`: direction ``th``, wrist height ``h``; None when unusable (with
+        ``strict``, a user-forced trajectory raises ConfigError instead)."""
+        u = np.array([math.cos(th), math.sin(th), 0.0])
+        quat = _yaw_quat(th)
+        up = np.array([0.0, 0.0, h])
 
-            lo_s, hi_s = 0.0, 0.5
-            if dist_at(lo_s) > script.gap_m:
-                raise ConfigError(f"HandScript.height_m={script.height_m}: at this height the hand passes over object "
-                                  f"{target} instead of stopping next to it (lower it, or use None)")
-            if dist_at(hi_s) < script.gap_m:
-                continue
-            for _ in range(30):
-                mid = 0.5 * (lo_s + hi_s)
-                if dist_at(mid) < script.gap_m:
-                    lo_s = mid
-                else:
-                    hi_s = mid
-            hover = c - u * hi_s + up
-            gap = dist_at(hi_s)
-            start = hover - u * script.retreat_m + np.array([0.0, 0.0, script.rise_m])
-            hits_table = blocked = False
-            for tau in np.linspace(0.0, 1.0, 16):
-                p = start + (hover - start) * tau
-                sd = self._pose_hand_scratch(p, quat)
-                if self._hand_distances(sd, table, 0.05) < 0.003:
-                    hits_table = True
-                    break
-                if others.size and self._hand_distances(sd, others, 0.05) < 0.01:
-                    blocked = True
-                    break
-            if hits_table:
-                if user_height or script.approach_deg is not None:
+        def dist_at(s: float) -> float:
+            return self._hand_distances(self._pose_hand_scratch(c - u * s + up, quat), tgt_geoms)
+
+        lo_s, hi_s = 0.0, 0.5
+        if dist_at(lo_s) > script.gap_m:
+            if strict and first and script.height_m is not None:
+                raise ConfigError(f"HandScript.height_m={script.height_m}: at this height the hand passes over "
+                                  f"object {target} instead of stopping next to it (lower it, or use None)")
+            return None  # too high: it would hover over the object, not next to it
+        if dist_at(hi_s) < script.gap_m:
+            return None
+        for _ in range(30):
+            mid = 0.5 * (lo_s + hi_s)
+            if dist_at(mid) < script.gap_m:
+                lo_s = mid
+            else:
+                hi_s = mid
+        hover = c - u * hi_s + up
+        gap = dist_at(hi_s)
+        start = hover - u * script.retreat_m + np.array([0.0, 0.0, script.rise_m])
+        for tau in np.linspace(0.0, 1.0, 16):
+            sd = self._pose_hand_scratch(start + (hover - start) * tau, quat)
+            if self._hand_distances(sd, table, 0.05) < 0.003:
+                if strict:
                     raise ConfigError(f"the hand trajectory toward object {target} (approach_deg="
                                       f"{script.approach_deg}, height_m={script.height_m}) intersects the table")
-                continue
-            if blocked:
+                return None
+            if others.size and self._hand_distances(sd, others, 0.05) < 0.01:
                 if script.approach_deg is not None:
                     raise ConfigError(f"the hand trajectory toward object {target} at approach_deg="
                                       f"{script.approach_deg} runs into another object")
-                continue
-            return HandPlan(target, th, hover, start, quat, gap, checked_directions=i + 1,
-                            aim=None if aim is None else c[:2].copy())
-        raise ConfigError(f"no collision-free hand approach to object {target} "
-                          f"({self.layout.object_names()[target]}) in scene {self.layout.scene_id}")
+                return None
+        return HandPlan(target, th, hover, start, quat, gap)
 
     def hand_distances(self) -> dict[str, float]:
         """Current minimum distances (metres, capped at 1 m) from the hand to the robot and to each object."""
