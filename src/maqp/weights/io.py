@@ -269,10 +269,15 @@ def load_model(path: str | os.PathLike[str], arch: str | None = None, **kw: Any)
     The architecture comes from ``arch``, else the sidecar, else ``infer_architecture``; ``in_channels`` and
     ``channel_size`` from ``kw``, else the sidecar, else the weight shapes. Other ``kw`` (``dropout``, ``prob``)
     go to ``create_model`` (the sidecar's values are the defaults). A file that does not fit raises WeightsError
-    listing the missing / unexpected / shape-mismatched keys.
+    listing the missing / unexpected / shape-mismatched keys. ``path`` may be ``'zoo:NAME'`` (a :mod:`maqp.zoo`
+    model; float16-stored files are upcast to the float32 network).
     """
     from maqp.models import create_model, load_state_dict_checked
 
+    if str(os.fspath(path)).startswith("zoo:"):  # a bundled / on-demand zoo model (maqp.zoo), e.g. 'zoo:NAME'
+        from maqp.zoo import resolve_zoo_spec
+
+        path = resolve_zoo_spec(path)
     p = Path(path)
     sd, meta = load_weights(p)
     name = arch or meta.get("arch")
