@@ -18,12 +18,10 @@ $(BIN)/maqp: pyproject.toml
 
 setup: $(BIN)/maqp
 
-# The full main job (`maqp demo`: bundled synthetic-trained network + patch + GLMBS) needs the model zoo, which is
-# still being trained. Until then `make demo` renders built-in synthetic scenes with hands (offline) and says so.
+# The main job on the built-in default: a bundled zoo network + its bundled HDPOS patch on synthetic scenes (offline).
 demo: setup
-	$(BIN)/maqp data synth --out runs/demo/scenes --num 8 --hands always --overwrite
-	@echo "demo: wrote 8 synthetic RGBD scenes with hands to runs/demo/scenes (Cornell layout + hand masks)."
-	@echo "demo: the network part of the demo needs the bundled model zoo, not shipped yet (see README, Status)."
+	$(BIN)/maqp demo --out runs/demo
+	@echo "demo: report in runs/demo/index.html (index.md, fig_patch.png, fig_quality.png, summary.json)"
 
 test: setup
 	MAQP_SHARED=$${MAQP_SHARED:-$(SHARED)} $(BIN)/python -m pytest -q
