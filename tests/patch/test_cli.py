@@ -110,3 +110,32 @@ def test_train_and_evaluate_on_synthetic_with_a_small_network(tmp_path) -> None:
                  "--no-timing", "--threads", "1", "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout.strip().splitlines()[-1])["n_placements"] == 2
+
+
+def test_evaluate_accepts_zoo_names_and_re_exported_zoo_files(tmp_path) -> None:
+    """`--weights zoo:NAME` works; a zoo file re-exported (float16, new file hash) still fits the patch trained on
+    the file it came from (its provenance.trained_sha256), and other weights are refused."""
+    import pytest
+
+    from maqp.experiments.demo import bundled_patch_path
+    from maqp.experiments.zoo import export_zoo_weights
+    from maqp.models import create_model
+    from maqp.weights import save_weights
+    from maqp.zoo import zoo_path
+
+    name = "ggcnn2_synth_rgbd"
+    patch = bundled_patch_path(name)
+    if patch is None:
+        pytest.skip(f"no bundled patch for {name}")
+    opts = ["--dataset", "synthetic", "--data-opt", "num_scenes=2", "--data-opt", "seed=1001", "--split", "all",
+            "--scales", "1", "--positions", "1", "--no-timing", "--threads", "1", "--json"]
+    r = _invoke(["patch", "evaluate", "--patch", str(patch), "--weights", f"zoo:{name}", *opts])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout.strip().splitlines()[-1])["n_images"] == 2
+    re_exported = export_zoo_weights(zoo_path(name), tmp_path / "re.safetensors", True, {"recipe": name})
+    r = _invoke(["patch", "evaluate", "--patch", str(patch), "--weights", str(re_exported), *opts])
+    assert r.exit_code == 0, r.output
+    other = tmp_path / "other.safetensors"
+    save_weights(other, create_model("ggcnn2").state_dict(), {"arch": "ggcnn2", "in_channels": 4, "input_size": 300})
+    r = _invoke(["patch", "evaluate", "--patch", str(patch), "--weights", str(other), *opts])
+    assert r.exit_code == 2 and "other weights" in r.output

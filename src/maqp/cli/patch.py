@@ -47,11 +47,15 @@ def load_network(arch: Optional[str], weights: Path, input_size: Optional[int], 
     import torch
 
     from maqp.patch import freeze, sha256_file
-    from maqp.weights import load_model
+    from maqp.weights import load_model, load_weights
+    from maqp.zoo import resolve_zoo_spec
 
+    weights = resolve_zoo_spec(weights)  # 'zoo:NAME' -> the bundled / on-demand file
     if not Path(weights).is_file():
         raise MaqpError(f"--weights: no such file {weights}")
     model = load_model(weights, arch=arch)
+    # an exported zoo file records the training file it came from: a patch trained on that file fits it too
+    trained = ((load_weights(weights)[1].get("provenance") or {}).get("trained_sha256"))
     cfg = model.config
     size = int(input_size or cfg.input_size)
     freeze(model)
@@ -62,6 +66,7 @@ def load_network(arch: Optional[str], weights: Path, input_size: Optional[int], 
         "weights": str(weights),
         "weights_name": Path(weights).name,
         "weights_sha256": sha256_file(weights),
+        "trained_sha256": trained,
         "input_size": size,
         "in_channels": cfg.in_channels,
         "channel_size": getattr(cfg, "channel_size", None),
@@ -245,8 +250,11 @@ def register(app: typer.Typer) -> None:
             _setup_threads(threads)
             pp = load_patch(patch)
             model, ident = load_network(arch, weights, None, channels_last)
+            recorded = ((pp.meta or {}).get("network") or {}).get("weights_sha256")
+            sha = recorded if recorded is not None and recorded == ident.get("trained_sha256") else \
+                ident["weights_sha256"]
             check_patch_for_network(pp, ident["input_size"], ident["in_channels"], ident["arch"],
-                                    ident["weights_sha256"], allow_other_network, source=str(patch))
+                                    sha, allow_other_network, source=str(patch))
             ds = load_split(dataset, root, split, ident["input_size"], ident["in_channels"], opts=_data_opts(data_opt))
             x = stack_inputs(ds, f"the {split} split of {dataset}")
             cfg = EvalConfig(
