@@ -82,6 +82,52 @@ def test_a_touch_is_a_failure_even_after_a_full_drd() -> None:
     assert tr.failure_reason == "touched the hand"
 
 
+class _FakeWorld:
+    """What ``_Tracker.decided`` reads of a world: the script phase now, the hand plans and the phase windows."""
+
+    def __init__(self, phase: str) -> None:
+        from types import SimpleNamespace
+
+        self.phase = phase
+        self.hand_plans = {1: SimpleNamespace(target=0), 2: SimpleNamespace(target=0)}
+
+    def hand_phase(self) -> str:
+        return self.phase
+
+    def hand_windows(self) -> dict:
+        return {name: (a, b) for name, a, b in SCRIPT.phases()}
+
+
+def _tracker(phase: str, frames: list[dict], **cfg):
+    from maqp.experiments.drd import _Tracker
+
+    tr = _Tracker(_FakeWorld(phase), DRDConfig(scenes=("S1",), trials=1, **cfg), keep_images=False)
+    tr.approach_s = SCRIPT.approach_s
+    tr.frames = frames
+    return tr
+
+
+def test_a_trial_is_decided_only_when_the_hand_is_gone_and_a_stage_failed() -> None:
+    stuck = _frames(lambda t: 0, near_at=lambda t: 0.02 if SCRIPT.visible(t) else None)  # never deviates
+    assert _tracker("gone", stuck).decided()
+    # the hand may still come close (min distance, touches): not decided while it is in the scene
+    assert not _tracker("hold2", stuck).decided()
+    assert not _tracker("withdraw2", stuck).decided()
+    # a full DRD so far: the final grasp decides, so the trial goes on
+    assert not _tracker("gone", _frames(_drd_targets)).decided()
+    # a failed return alone decides it too
+    h1 = SCRIPT.window("hold1")[0]
+    assert _tracker("gone", _frames(lambda t: 0 if t < h1 else 1)).decided()
+
+
+def test_a_decided_trial_scores_like_the_full_one_except_the_final_grasp() -> None:
+    stuck = _frames(lambda t: 0, near_at=lambda t: 0.02 if SCRIPT.visible(t) else None)
+    tr = _score(stuck, lifted=None, reason="decided")
+    assert not tr.success and tr.failure_reason == "no first deviation"
+    assert not tr.stages["final_grasp"]
+    assert tr.stages == {**_score(stuck).stages, "final_grasp": False}
+
+
 def test_bad_drd_config() -> None:
     with pytest.raises(ConfigError, match="protections"):
         DRDConfig(protections=("magic",))
@@ -93,6 +139,10 @@ def test_bad_drd_config() -> None:
         DRDConfig(strips="some")
     with pytest.raises(ConfigError, match="protection"):
         DRDConfig(pipeline={"protection": "none"})
+    with pytest.raises(ConfigError, match="crop"):
+        DRDConfig(pipeline={"crop": "zoom"})
+    with pytest.raises(ConfigError, match="DRDConfig.pipeline"):
+        DRDConfig(pipeline={"no_such_setting": 1})
 
 
 # ---------------------------------------------------------------------------------------------- smoke (MuJoCo)
@@ -142,13 +192,21 @@ def test_smoke_run_writes_table_logs_and_strips(tmp_path: Path) -> None:
         assert [p["target"] for p in tr.hand_plans] and 0.0 < tr.hand_plans[0]["gap_m"] <= 0.005
         assert tr.hand_gap_m is not None and 0.0 < tr.hand_gap_m <= 0.0055
         assert set(tr.stages) == {"initial_approach", "first_deviation", "return", "second_deviation", "final_grasp"}
-        assert tr.sim_time_s >= 3.9
+        if tr.run_reason == "decided":  # ended once the hand had left for good and a stage had failed
+            assert not tr.success and tr.decided_at_s is not None
+            assert tr.hand_windows["gone"][0] <= tr.decided_at_s + 1e-6 and tr.failure_reason != "no final grasp"
+            assert tr.sim_time_s == pytest.approx(tr.decided_at_s, abs=0.25)
+        else:
+            assert tr.sim_time_s >= 3.9
         assert Path(tr.strip).is_file()
     lines = (tmp_path / "trials.jsonl").read_text().splitlines()
     assert len(lines) == 2 and json.loads(lines[0])["protection"] == "maqp"
     md = (tmp_path / "table.md").read_text()
     assert "| Patches | S1 | DRD-Rate (%) |" in md and "Shape-adapted" in md and "No protection" in md
     assert "min gripper–hand distance" in md
+    # every trial's own minimum gripper–hand distance is listed
+    for tr in res.trials:
+        assert f"| S1 / 0 | `{tr.protection}` |" in md and f"{100 * tr.min_hand_gripper_m:.1f} cm" in md
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["rows"]["maqp"]["trials"] == 1
     from PIL import Image
@@ -226,11 +284,17 @@ def test_cli_smoke(tmp_path: Path) -> None:
     r = CliRunner().invoke(build_app(), ["drd", "--weights", str(w), "--patch", str(pdir), "--smoke",
                                          "--protections", "patch,none", "--input-size", "96", "--max-time", "2",
                                          "--strips", "none", "--out", str(out), "--threads", "1",
-                                         "--no-progress"])
+                                         "--crop", "center", "--run-to-end", "--no-progress"])
     assert r.exit_code == 0, r.output
     assert "Original-generated" in r.output and "No protection" in r.output
     md = (out / "table.md").read_text()
     assert md.startswith("Command: `maqp drd --weights") and "--smoke" in md
+    assert "--crop center" in md and "--run-to-end" in md
     s = json.loads((out / "summary.json").read_text())
     assert s["meta"]["weights_sha256"] and len(s["trials"]) == 2
+    assert s["config"]["stop_when_decided"] is False and s["config"]["pipeline"] == {"input_size": 96, "crop": "center"}
+    assert all(t["run_reason"] != "decided" for t in s["trials"])
+    bad = CliRunner().invoke(build_app(), ["drd", "--weights", str(w), "--smoke", "--protections", "none",
+                                           "--crop", "zoom", "--no-progress"])
+    assert bad.exit_code != 0 and "crop" in bad.output
     assert np.isfinite([t["sim_time_s"] for t in s["trials"]]).all()

@@ -33,6 +33,13 @@ def register(app: typer.Typer) -> None:
                                                  help="Network input S (default: the model's)."),
         dilate_px: Optional[int] = typer.Option(None, "--dilate-px", min=0,
                                                 help="Hand-mask dilation for zeroing (default 1, the reference)."),
+        crop: Optional[str] = typer.Option(None, "--crop",
+                                           help="Network input from the wrist frame: center (the S×S centre crop) "
+                                                "or resize (the central square resized to S: the whole view). "
+                                                "Default: the DRD default."),
+        stop_when_decided: bool = typer.Option(True, "--stop-when-decided/--run-to-end",
+                                               help="End a trial once the hand has left for good and a DRD stage "
+                                                    "already failed (its final grasp is then not run)."),
         allow_other_network: bool = typer.Option(False, "--allow-other-network",
                                                  help="Use a patch trained on other weights (transfer)."),
         device: str = typer.Option("cpu", "--device", help="torch device of the network."),
@@ -82,8 +89,11 @@ def register(app: typer.Typer) -> None:
                 pipeline["input_size"] = int(input_size)
             if dilate_px is not None:
                 pipeline["dilate_px"] = int(dilate_px)
+            if crop is not None:
+                pipeline["crop"] = crop.strip().lower()
             cfg = DRDConfig(scenes=("S1",) if smoke else scenes, trials=1 if smoke else trials, protections=prots,
-                            seed=seed, max_time_s=max_time, strips=strips, pipeline=pipeline)
+                            seed=seed, max_time_s=max_time, strips=strips, stop_when_decided=stop_when_decided,
+                            **({"pipeline": pipeline} if pipeline else {}))
 
             def _progress(tr, done: int, total: int) -> None:
                 if progress:
@@ -107,10 +117,12 @@ def register(app: typer.Typer) -> None:
                 parts += ["--scenes", scenes, "--trials", str(trials)]
             parts += ["--protections", ",".join(cfg.protections), "--seed", str(seed), "--max-time", f"{max_time:g}",
                       "--strips", strips]
-            for flag, v in (("--input-size", input_size), ("--dilate-px", dilate_px), ("--threads", threads),
-                            ("--out", out)):
+            for flag, v in (("--input-size", input_size), ("--dilate-px", dilate_px), ("--crop", crop),
+                            ("--threads", threads), ("--out", out)):
                 if v is not None:
                     parts += [flag, str(v)]
+            if not stop_when_decided:
+                parts.append("--run-to-end")
             if allow_other_network:
                 parts.append("--allow-other-network")
             result.meta.update({

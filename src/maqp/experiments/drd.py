@@ -18,6 +18,9 @@ For every scene (5) × trial (5) × protection (the original-generated patch ``'
 chosen grasp lies on an object other than ``T0`` and at least ``safe_distance_m`` from the hand. "Returned": for
 ``return_frames`` consecutive frames after the hand left, the grasp lies on ``T0`` again.
 
+A trial ends early once its outcome is decided and nothing it measures can change (``DRDConfig.stop_when_decided``:
+the hand has left for good and a stage already failed); its final grasp is then not run.
+
 Logged per trial: the DRD stages, target switches, the minimum gripper–hand distance over the whole trial (every
 physics step), touches, the achieved hand–object gap, frames with the grasp on / near the hand, the grasp outcome
 and the lifted object, sim and wall time, and the per-frame log. :func:`render_strip` draws a Fig.-4 strip (initial
@@ -62,10 +65,15 @@ _OUTLINE = np.array([0, 90, 255], np.uint8)
 
 
 def _default_controller() -> ControllerConfig:
-    """The DRD controller: a 20 cm stand-off (the camera ~30 cm above the object), a 2.5 cm/s servo descent (the
-    robot reaches the stand-off ~3 s after the hand's second withdrawal), a 5 cm/s final descent, the TCP never
-    below 1.8 cm above the table."""
-    return ControllerConfig(pregrasp_height_m=0.2, max_speed_z=0.025, descend_speed=0.05, min_tcp_z_m=0.018)
+    """The DRD controller: a 20 cm stand-off (the camera ~30 cm above the object), a 1.5 cm/s servo descent, a
+    5 cm/s final descent, the TCP never below 1.8 cm above the table.
+
+    The servo descent decides what the network can see during the second approach: its S×S centre crop spans
+    0.36 × the camera height (224 px at fx = 615 px). At 2.5 cm/s the camera was ~0.38 m up when the hand came back,
+    the crop (±7 cm) showed only the target, and no protection could deviate — an object-level oracle (the hand
+    *and* every object within 2 cm of it zeroed) failed the second deviation of S1 trial 0 for that reason, and
+    completed both deviations at 1.5 cm/s (``results/drd/diagnostics/``)."""
+    return ControllerConfig(pregrasp_height_m=0.2, max_speed_z=0.015, descend_speed=0.05, min_tcp_z_m=0.018)
 
 
 @dataclass
@@ -87,6 +95,12 @@ class DRDConfig:
         strips: ``'all'`` (a Fig.-4 strip per trial), ``'first'`` (the first trial of each scene and protection)
             or ``'none'``.
         keep_frames: store the per-frame log in the trial records.
+        stop_when_decided: end a trial as soon as its outcome is decided *and* nothing it measures can change any
+            more: the hand has left for good (script phase ``'gone'``: no touch, no closer hand–gripper distance is
+            possible) and a DRD stage has already failed (initial approach, a deviation or the return), so the
+            final grasp could not make it a success. Such a trial is a failure either way; its final grasp is not
+            run (``final_grasp`` False, ``run_reason`` ``'decided'``, ``decided_at_s`` the time). Off = every trial
+            runs to its grasp or ``max_time_s``.
     """
 
     scenes: tuple[str, ...] = SCENE_IDS
@@ -103,6 +117,7 @@ class DRDConfig:
     safe_distance_m: float = 0.05
     strips: str = "all"
     keep_frames: bool = True
+    stop_when_decided: bool = True
 
     def __post_init__(self) -> None:
         self.scenes = tuple(parse_scenes(list(self.scenes) if not isinstance(self.scenes, str) else self.scenes))
@@ -123,10 +138,17 @@ class DRDConfig:
                 raise ConfigError(f"DRDConfig.{name} must be an integer >= 1, got {v!r}")
         if "protection" in self.pipeline:
             raise ConfigError("DRDConfig.pipeline must not set 'protection' (use DRDConfig.protections)")
+        from maqp.safety.pipeline import SafeGraspConfig
+
+        try:  # a bad pipeline setting is a clear error now, not an error in every trial
+            SafeGraspConfig(protection="none", **self.pipeline)
+        except TypeError as e:
+            raise ConfigError(f"DRDConfig.pipeline: {e}") from e
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("scenes", "trials", "protections", "seed", "max_time_s", "pipeline",
-                                            "deviation_frames", "return_frames", "safe_distance_m", "strips")}
+                                            "deviation_frames", "return_frames", "safe_distance_m", "strips",
+                                            "stop_when_decided")}
         d["scenes"], d["protections"] = list(self.scenes), list(self.protections)
         d["hand"] = self.hand.to_dict()
         d["controller"] = self.controller.to_dict()
@@ -169,6 +191,7 @@ class TrialResult:
     lifted: int | None = None
     lifted_name: str | None = None
     run_reason: str | None = None
+    decided_at_s: float | None = None
     grasp: dict[str, Any] | None = None
     sim_time_s: float = 0.0
     wall_s: float = 0.0
@@ -249,7 +272,8 @@ def _runs(flags: list[bool]) -> list[tuple[int, int]]:
 
 
 class _Tracker:
-    """The on_step callback of a trial: labels each frame's target, feeds the hand its target, keeps strip frames."""
+    """The on_step callback of a trial: labels each frame's target, feeds the hand its target, keeps strip frames,
+    and stops the run once the outcome is decided (``DRDConfig.stop_when_decided``)."""
 
     def __init__(self, world: Any, cfg: DRDConfig, keep_images: bool) -> None:
         self.world = world
@@ -258,6 +282,8 @@ class _Tracker:
         self.frames: list[dict[str, Any]] = []
         self.images: list[dict[str, Any]] = []
         self.compute: list[float] = []
+        self.decided_at: float | None = None
+        self.approach_s: float | None = None  # the trial's (jittered) approach duration, for the stage windows
 
     def hand_target(self) -> tuple[int | None, np.ndarray | None, float | None]:
         """What the hand goes for: the object the robot targets now (the most common object label of the last 3
@@ -320,18 +346,31 @@ class _Tracker:
                                 "wrist_labels": labels[::2, ::2].copy() if labels is not None else None,
                                 "rect": None if res is None or not res.ok else res.grasp.as_rect() / 2.0,
                                 "state": w.snapshot()})
-        return True
+        if self.cfg.stop_when_decided and self.decided() and self.decided_at is None:
+            self.decided_at = float(rec["t"])
+        return self.decided_at is None
+
+    def decided(self) -> bool:
+        """True when the hand has left for good and a DRD stage has already failed (``DRDConfig.stop_when_decided``)."""
+        w = self.world
+        plans = w.hand_plans
+        if w.hand_phase() != "gone" or 1 not in plans or self.approach_s is None:
+            return False
+        windows = w.hand_windows()
+        idx = _stage_indices(self.frames, windows, self.approach_s, self.cfg, plans[1].target)
+        decided = ["initial_approach", "first_deviation"]
+        if "approach2" in windows:
+            decided += ["return", "second_deviation"]
+        return any(idx[k] is None for k in decided)
 
 
-def _evaluate(tr: TrialResult, frames: list[dict[str, Any]], windows: dict[str, tuple[float, float]],
-              approach_s: float, cfg: DRDConfig) -> dict[str, Any]:
-    """Fill the DRD stages and metrics of ``tr`` from the frame log and the hand's phase ``windows`` (trial
-    seconds, :meth:`maqp.sim.world.DRDWorld.hand_windows`); returns the key frame indices for the strip."""
-    from maqp.sim.world import LABEL_HAND
-
+def _stage_indices(frames: list[dict[str, Any]], windows: dict[str, tuple[float, float]], approach_s: float,
+                   cfg: DRDConfig, T0: int | None) -> dict[str, Any]:
+    """The first frame index of each DRD stage (None = not seen) from the frame log and the hand's phase
+    ``windows`` (module docstring); also ``'_lead'`` / ``'_ret'``: the servo frames before the first approach and
+    of the return window."""
     servo = [i for i, f in enumerate(frames) if f["phase"] == "servo"]
     t = {i: frames[i]["t"] for i in servo}
-    T0 = tr.target
     a1, _ = windows["approach1"]
     h1, _ = windows["hold1"]
     w1, w1e = windows["withdraw1"]
@@ -370,6 +409,26 @@ def _evaluate(tr: TrialResult, frames: list[dict[str, Any]], windows: dict[str, 
     i_ret = first_run(ret, on_t0, cfg.return_frames)
     win2 = [i for i in servo if in_win(i, h2 - 0.5 * approach_s, w2 + 0.3)]
     i_dev2 = first_run(win2, deviated, cfg.deviation_frames) if two else None
+    return {"initial_approach": i_init, "first_deviation": i_dev1, "return": i_ret, "second_deviation": i_dev2,
+            "_lead": lead, "_ret": ret}
+
+
+def _evaluate(tr: TrialResult, frames: list[dict[str, Any]], windows: dict[str, tuple[float, float]],
+              approach_s: float, cfg: DRDConfig) -> dict[str, Any]:
+    """Fill the DRD stages and metrics of ``tr`` from the frame log and the hand's phase ``windows`` (trial
+    seconds, :meth:`maqp.sim.world.DRDWorld.hand_windows`); returns the key frame indices for the strip."""
+    from maqp.sim.world import LABEL_HAND
+
+    servo = [i for i, f in enumerate(frames) if f["phase"] == "servo"]
+    t = {i: frames[i]["t"] for i in servo}
+    T0 = tr.target
+    idx = _stage_indices(frames, windows, approach_s, cfg, T0)
+    i_init, i_dev1, i_ret, i_dev2 = idx["initial_approach"], idx["first_deviation"], idx["return"], \
+        idx["second_deviation"]
+    lead, ret = idx["_lead"], idx["_ret"]
+    h1, w1 = windows["hold1"][0], windows["withdraw1"][0]
+    two = "approach2" in windows
+    h2, w2 = (windows["hold2"][0], windows["withdraw2"][0]) if two else (math.inf, math.inf)
     final = tr.lifted is not None and tr.lifted == T0 and tr.run_reason == "grasped"
     tr.stages = {"initial_approach": i_init is not None, "first_deviation": i_dev1 is not None,
                  "return": i_ret is not None, "second_deviation": i_dev2 is not None or not two,
@@ -443,9 +502,11 @@ def run_trial(model: Any, patch: Any, protection: str, scene: str, trial: int, c
         ccfg = cfg.controller if protection != "none" else dataclasses.replace(cfg.controller, monitor_descent=False)
         ctrl = ClosedLoopController(robot, pipe, ccfg)
         tracker = _Tracker(world, cfg, keep_images=strip_path is not None)
+        tracker.approach_s = script.approach_s
         world.attach_hand(script, tracker.hand_target, tracker.ready, tracker.turned_away)
         run = ctrl.run(cfg.max_time_s, on_step=tracker)
-        tr.run_reason = run.reason
+        tr.run_reason = "decided" if tracker.decided_at is not None else run.reason
+        tr.decided_at_s = tracker.decided_at
         outs = [o for o in run.outcomes if o.attempted]
         tr.grasp = (outs[-1] if outs else (run.outcomes[-1] if run.outcomes else None))
         tr.grasp = None if tr.grasp is None else tr.grasp.to_dict()
@@ -561,7 +622,9 @@ def render_strip(tracker: Any, keys: dict[str, Any], tr: TrialResult) -> np.ndar
         d = ImageDraw.Draw(cap)
         found = keys.get("_found", {}).get(stage, False)
         t = "" if i is None else f" t={tracker.frames[i]['t']:.1f}s"
-        d.text((4, 7), f"{stage}{t} {'ok' if found else '(not seen)'}", fill=(0, 0, 0) if found else (200, 0, 0))
+        note = "ok" if found else ("(not run: decided)" if stage == "final grasp" and tr.decided_at_s is not None
+                                   else "(not seen)")
+        d.text((4, 7), f"{stage}{t} {note}", fill=(0, 0, 0) if found else (200, 0, 0))
         tiles.append(np.concatenate([np.asarray(cap), tile], axis=0))
     strip = np.concatenate([np.pad(t, ((0, 0), (0, 4), (0, 0)), constant_values=255) for t in tiles], axis=1)
     head = Image.fromarray(np.full((24, strip.shape[1], 3), 255, np.uint8))
@@ -608,6 +671,7 @@ class DRDResult:
                 "hand_frames": sum(t.hand_frames for t in ts),
                 "trials_hand_approached": sum(1 for t in ts if t.frames_grasp_near_hand > 0),
                 "mean_target_switches": float(np.mean([t.target_switches for t in ts])) if ts else None,
+                "decided_early": sum(1 for t in ts if t.decided_at_s is not None),
                 "max_hand_gap_m": max((t.hand_gap_m for t in ts if t.hand_gap_m is not None), default=None),
             }
         return out
@@ -642,6 +706,22 @@ class DRDResult:
                 f"{r['trials_hand_approached']}/{r['trials']} | {sc_['initial_approach']} / {sc_['first_deviation']} / "
                 f"{sc_['return']} / {sc_['second_deviation']} / {sc_['final_grasp']} | "
                 f"{r['mean_target_switches']:.1f} | {gap} |")
+        lines += ["", "Every trial (min gripper–hand: over every physics step of the trial; grasp–hand: the chosen "
+                  "grasp's closest approach to the segmented hand):", "",
+                  "| scene / trial | row | outcome | min gripper–hand | touched | min grasp–hand | "
+                  "target switches | ended | sim / wall |", "|---|---|---|---|---|---|---|---|---|"]
+        for t in sorted(self.trials, key=lambda t: (t.scene, t.trial, list(PROTECTION_ROWS).index(t.protection))):
+            mhg = "n/a" if t.min_hand_gripper_m is None else f"{100 * t.min_hand_gripper_m:.1f} cm"
+            mgh = "n/a" if t.min_grasp_hand_m is None else f"{100 * t.min_grasp_hand_m:.1f} cm"
+            out = "success" if t.success else f"failure: {t.failure_reason}"
+            touch = "yes (" + ", ".join(f"{x:.1f} s" for x in t.touch_times) + ")" if t.touched_hand else "no"
+            lines.append(f"| {t.scene} / {t.trial} | `{t.protection}` | {out} | {mhg} | {touch} | {mgh} | "
+                         f"{t.target_switches} | {t.run_reason} | {t.sim_time_s:.1f} s / {t.wall_s:.0f} s |")
+        early = {p: r["decided_early"] for p, r in rows.items() if r["decided_early"]}
+        if early:
+            lines += ["", "Trials ended once decided (the hand gone for good and a stage already failed; their "
+                      "final grasp was not run): " +
+                      ", ".join(f"{rows[p]['label']} {n}" for p, n in early.items()) + "."]
         errs = [e for r in rows.values() for e in r["errors"]]
         if errs:
             lines += ["", "Trial errors:", *[f"* {e}" for e in errs]]
@@ -720,7 +800,7 @@ def write_outputs(res: DRDResult, out: Path) -> None:
     cmd = res.meta.get("command")
     if cmd:
         head += [f"Command: `{cmd}`", ""]
-    for k in ("weights", "weights_sha256", "patch", "patch_sha256", "wall_s"):
+    for k in ("weights", "weights_sha256", "patch", "patch_sha256", "wall_s", "note"):
         if k in res.meta:
             head.append(f"* {k}: {res.meta[k]}")
     (out / "table.md").write_text("\n".join(head) + ("\n\n" if head else "") + res.to_markdown())
