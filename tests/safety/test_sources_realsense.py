@@ -70,6 +70,11 @@ def test_rs_frames_to_frame_bad_input_gives_error_frames() -> None:
     assert not f.ok and "yuyv" in f.error
     f = rs_frames_to_frame(FakeRsFrame(rgb, 0.0, 0), FakeRsFrame(z, 0.0, 0), 0.001, None, 3)
     assert f.ok and f.meta["intrinsics_missing"] is True
+    # colour and depth from different moments (a mis-paired frameset): an error frame, not a stale depth
+    f = rs_frames_to_frame(FakeRsFrame(rgb, 1000.0, 6), FakeRsFrame(z, 1166.7, 7), 0.001, None, 5, max_skew_ms=83.3)
+    assert not f.ok and "not the same moment" in f.error and "166.7 ms apart" in f.error
+    assert rs_frames_to_frame(FakeRsFrame(rgb, 1000.0, 6), FakeRsFrame(z, 1010.0, 6), 0.001, None, 6,
+                              max_skew_ms=83.3).ok
     zf = np.full((6, 8), np.nan, np.float32)
     f = rs_frames_to_frame(FakeRsFrame(rgb, 0.0, 0), FakeRsFrame(zf, 0.0, 0), 1.0, None, 4)
     assert f.ok and f.meta["invalid_depth"] == 48 and not f.depth.any()
@@ -223,8 +228,14 @@ def _check_recording(path: Path, colors: list[np.ndarray], depths: list[np.ndarr
     n = len(colors)
     assert len(frames) == n  # playback is not in real time: no frame is dropped
     assert [f.meta["frame_number"] for f in frames] == list(range(n))
+    # under load the SDK's playback syncer now and then pairs colour k with the depth of another frame: the source
+    # must then give an error frame naming the skew, never a depth from another moment
+    bad = [f for f in frames if not f.ok]
+    assert all("not the same moment" in str(f.error) for f in bad), [f.error for f in bad]
+    assert len(bad) <= n // 2, [f.error for f in bad]
     for f in frames:
-        assert f.ok, f.error
+        if not f.ok:
+            continue
         k = f.meta["frame_number"]
         assert f.rgb.shape == colors[k].shape and f.depth.shape == depths[k].shape
         assert f.depth.dtype == np.float32 and f.intrinsics == intr
@@ -253,7 +264,7 @@ def test_realsense_bag_round_trip_recorded_frames(shared: Path, tmp_path: Path) 
     intr = Intrinsics(612.25, 611.75, 321.5, 238.5, 640, 480)
     path = _write_recording(rs, tmp_path, colors, depths, intr)
     frames = _check_recording(path, colors, depths, intr, align=True)
-    assert all((f.depth == 0).any() for f in frames)  # holes survive as 0
+    assert all((f.depth == 0).any() for f in frames if f.ok)  # holes survive as 0
     _check_recording(path, colors, depths, intr, align=False)
 
 

@@ -61,8 +61,24 @@ def _frame_array(f: Any) -> np.ndarray:
     return np.asanyarray(f.get_data())
 
 
+def _stamp_ms(f: Any) -> float | None:
+    try:
+        return float(f.get_timestamp()) if f else None
+    except Exception:  # noqa: BLE001 - a fake / broken frame
+        return None
+
+
+def _stream_fps(f: Any) -> float | None:
+    try:
+        v = float(f.get_profile().fps())
+        return v if v > 0 else None
+    except Exception:  # noqa: BLE001 - a fake frame without a profile
+        return None
+
+
 def rs_frames_to_frame(color: Any, depth: Any, depth_scale: float, intrinsics: Intrinsics | None, index: int,
-                       color_format: str = "rgb8", t0_ms: float | None = None, source: str = "realsense") -> Frame:
+                       color_format: str = "rgb8", t0_ms: float | None = None, source: str = "realsense",
+                       max_skew_ms: float | None = None) -> Frame:
     """Convert a colour and a depth frame (pyrealsense2 frames, or anything with ``get_data()`` and
     ``get_timestamp()`` in ms and optionally ``get_frame_number()``) to a :class:`Frame`.
 
@@ -70,6 +86,8 @@ def rs_frames_to_frame(color: Any, depth: Any, depth_scale: float, intrinsics: I
     multiplied by ``depth_scale`` (metres per unit). A missing (``None`` or falsy) frame, an unsupported colour format
     or unusable data gives an error frame. ``timestamp`` = (frame time − ``t0_ms``) / 1000 s (``t0_ms`` None: the
     colour frame's own time). ``meta``: ``frame_number``, ``device_timestamp_ms``, ``depth_scale``.
+    ``max_skew_ms``: colour and depth stamped further apart than this are not one moment (a frameset the SDK's
+    syncer paired wrongly, seen in non-real-time playback): an error frame, never a depth from another instant.
     """
     fmt = str(color_format).rsplit(".", 1)[-1].lower()
     ts_ms = None
@@ -93,6 +111,10 @@ def rs_frames_to_frame(color: Any, depth: Any, depth_scale: float, intrinsics: I
     if not color or not depth:
         missing = " and ".join(n for n, f in (("colour", color), ("depth", depth)) if not f)
         return error_frame(index, t, name, f"the {source} frameset has no {missing} frame", **meta)
+    tc, td = _stamp_ms(color), _stamp_ms(depth)
+    if max_skew_ms is not None and tc is not None and td is not None and abs(tc - td) > max_skew_ms:
+        return error_frame(index, t, name, f"the {source} frameset pairs colour and depth {abs(tc - td):.1f} ms apart "
+                           f"(> {max_skew_ms:.1f} ms): not the same moment, frame skipped", **meta)
     if fmt not in ("rgb8", "bgr8", "rgba8", "bgra8"):
         return error_frame(index, t, name, f"unsupported colour format {fmt!r} from {source} (use rgb8)", **meta)
     if not (isinstance(depth_scale, (int, float)) and math.isfinite(depth_scale) and depth_scale > 0):
@@ -266,7 +288,9 @@ class RealSenseSource(BaseSource):
                     t0_ms = float((color or depth).get_timestamp())
                 except Exception:  # noqa: BLE001
                     t0_ms = None
+            fps = _stream_fps(color) or _stream_fps(depth) or float(self.fps)
             frame = rs_frames_to_frame(color, depth, self.depth_scale or 0.0, self._intrinsics, index,
-                                       color_format=self._color_format, t0_ms=t0_ms, source=self._where)
+                                       color_format=self._color_format, t0_ms=t0_ms, source=self._where,
+                                       max_skew_ms=500.0 / fps)
             yield frame
             index += 1
