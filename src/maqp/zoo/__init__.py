@@ -99,7 +99,7 @@ _RECIPES: tuple[ZooRecipe, ...] = (
     ZooRecipe("ggcnn2_synth_rgbd", "ggcnn2", None, steps=2000, note="GG-CNN2, 300 px crops"),
     ZooRecipe("ggcnn_synth_rgbd", "ggcnn", None, steps=1500, anneal_steps=500, bundled=False,
               note="GG-CNN, 300 px crops"),
-    ZooRecipe("grconvnet_synth_rgbd_ch16", "grconvnet", 16, steps=1750, anneal_steps=250, bundled=False,
+    ZooRecipe("grconvnet_synth_rgbd_ch16", "grconvnet", 16, steps=1750, anneal_steps=250,
               note="GR-ConvNet at channel_size 16 (32 is ~4x the CPU cost per step)"),
     ZooRecipe("fcgnet_synth_rgbd", "fcgnet", None, steps=1000, anneal_steps=250, bundled=False, fp16=True,
               note="FCG-Net (2.2 M params, float16 storage)"),
