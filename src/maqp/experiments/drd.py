@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from maqp.errors import ConfigError
+from maqp.jsonutil import to_jsonable
 from maqp.robot.controller import ControllerConfig
 from maqp.sim.hand import HandScript
 from maqp.sim.scenes import SCENE_IDS, parse_scenes
@@ -219,27 +220,13 @@ class TrialResult:
         if not frames:
             d.pop("frame_log")
         d["failure_reason"] = self.failure_reason
-        return _jsonable(d)
+        return to_jsonable(d)
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> "TrialResult":
         """Inverse of :meth:`to_json` (a ``trials.jsonl`` line)."""
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
 
 
 def _label_at(labels: np.ndarray, row: int, col: int, radius: int = 4) -> int:
@@ -677,7 +664,7 @@ class DRDResult:
         return out
 
     def to_json(self, frames: bool = False) -> dict[str, Any]:
-        return _jsonable({"config": self.config.to_dict(), "meta": self.meta, "rows": self.rows(),
+        return to_jsonable({"config": self.config.to_dict(), "meta": self.meta, "rows": self.rows(),
                           "paper": PAPER_TABLE6, "trials": [t.to_json(frames=frames) for t in self.trials]})
 
     def to_markdown(self) -> str:

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from maqp.jsonutil import to_jsonable
+
 __all__ = ["write_report", "fig_patch", "fig_quality", "report_blocks", "blocks_to_markdown", "blocks_to_html",
            "write_summary_json", "format_summary"]
 
@@ -33,28 +35,12 @@ COLOUR_HAND = "#00e5ff"
 
 
 # ------------------------------------------------------------------------------------------------------ helpers
-def _json_clean(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _json_clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_clean(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _json_clean(v.tolist())
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, Path):
-        return str(v)
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
 def write_summary_json(summary: dict[str, Any], path: str | Path) -> Path:
     """Write ``summary`` as indented JSON (NaN/inf → null), atomically."""
     from maqp.patch.patches import write_json
 
     p = Path(path)
-    write_json(p, _json_clean(summary))
+    write_json(p, to_jsonable(summary))
     return p
 
 

@@ -70,6 +70,7 @@ import numpy as np
 from maqp.adapt.glmbs import GLMBSConfig
 from maqp.data.camera import Intrinsics, distance_to_mask_m
 from maqp.errors import ConfigError, DataError
+from maqp.jsonutil import to_jsonable
 from maqp.safety.composite import CompositeConfig
 
 logger = logging.getLogger(__name__)
@@ -372,21 +373,7 @@ class SafetyRow:
     hand_free: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_clean(dataclasses.asdict(self))
-
-
-def _json_clean(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _json_clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_clean(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _json_clean(v.tolist())
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    return v
+        return to_jsonable(dataclasses.asdict(self), nonfinite="string")
 
 
 @dataclass
@@ -432,7 +419,7 @@ class SafetyEvalResult:
         if frames:
             out["frames"] = self.frames
             out["hand_free_frames"] = self.hand_free_frames
-        return _json_clean(out)
+        return to_jsonable(out, nonfinite="string")
 
     def to_markdown(self) -> str:
         """A Markdown table of every row, with n, seeds and the definitions."""

@@ -23,6 +23,7 @@ from maqp.data.synth.render import (DepthNoise, Material, RayCast, Table, add_no
 from maqp.data.synth.shapes import (SHAPES, ObjectShape, place_object, random_colour, sample_object_material,
                                     sample_shape)
 from maqp.errors import ConfigError
+from maqp.jsonutil import to_jsonable
 
 __all__ = ["SyntheticConfig", "SyntheticScene", "render_scene", "HAND_MODES", "HAND_PLACEMENTS", "scene_seed"]
 
@@ -561,9 +562,9 @@ def render_scene(seed: int, config: SyntheticConfig | None = None) -> SyntheticS
                      "params": {k: (float(v) if isinstance(v, (float, np.floating)) else v)
                                 for k, v in p.shape.params.items()},
                      "num_rects": int((rect_labels == p.label).sum())} for p in placed],
-        "hand": _jsonable(hand_info),
+        "hand": to_jsonable(hand_info),
         "light": {"elevation_deg": math.degrees(el), "azimuth_deg": math.degrees(azl), "ambient": ambient},
-        "config": _jsonable(dataclasses.asdict(cfg)),
+        "config": to_jsonable(dataclasses.asdict(cfg)),
     }
     return SyntheticScene(rgb=rgb, depth=depth, depth_clean=depth_clean, rects=rects_all,
                           rect_labels=rect_labels, hand_mask=hand_mask, labels=labels, intrinsics=intr,
@@ -588,13 +589,3 @@ def _all_rects(placed: list[_Placed], table: Table, intr: Intrinsics, labels: np
     return np.concatenate(rs), np.concatenate(ls)
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    return obj
