@@ -319,3 +319,26 @@ def test_cli_writes_cornell_layout_that_cornell_reads(tmp_path):
         f"pcd0100{s}" for s in ("r.png", "d.tiff", "d_raw.tiff", "cpos.txt", "cneg.txt"))
     res = runner.invoke(app, ["data", "synth", "--out", str(tmp_path / "x"), "--hands", "sometimes"])
     assert res.exit_code == 2 and "--hands" in res.output
+
+
+def test_tool_heads_are_labelled_whenever_they_fit_the_gripper():
+    """A graspable tool head (box or rounded; across-width + margin <= the gripper opening) always gets one grasp
+    across it; one that is too wide never does (until 0.1 only half the box heads and no rounded head were)."""
+    from maqp.data.synth.shapes import sample_shape
+
+    seen = {"sphere": 0, "box": 0, "too_wide": 0}
+    for seed in range(300):
+        shape = sample_shape("tool", np.random.default_rng(seed), max_open=0.10)
+        head = next(p for p in shape.parts if p.part == "head")
+        hw = 2.0 * float(head.s[1])
+        on_head = [g for g in shape.grasps if abs(g.x - float(head.c[0])) < 1e-9]
+        if hw + 0.02 <= 0.10:  # fits whatever the sampled margin (0.8-2 cm)
+            assert len(on_head) == 1, f"seed {seed}: graspable {shape.params['head']} head without a grasp"
+        if hw + 0.008 > 0.10:
+            assert not on_head, f"seed {seed}: a {hw:.3f} m head cannot be grasped by a 0.10 m gripper"
+        for g in on_head:
+            assert abs(g.angle - np.pi / 2) < 1e-9 and 0.012 <= g.jaw <= 0.035 and g.opening <= 0.10
+            assert abs(g.opening - hw) <= 0.02 + 1e-9
+            seen[shape.params["head"]] += 1
+        seen["too_wide"] += not on_head
+    assert seen["sphere"] > 10 and seen["box"] > 30 and seen["too_wide"] > 10, seen

@@ -224,8 +224,15 @@ def sample_shape(kind: str, rng: np.random.Generator, max_open: float = 0.10) ->
         jaw = _jaw(rng, width_h + margin)
         g = _line_grasps(rng, -Lh / 2 + jaw / 2 + 0.005, Lh / 2 - jaw / 2 - 0.012, 0.0, z_handle, np.pi / 2, width_h,
                          n_along + 1, margin, max_open)
-        if head_kind == "box" and hw + margin <= max_open and rng.random() < 0.5:
-            g.append(GraspSpec(hx, 0.0, hh, np.pi / 2, hw + margin, _jaw(rng, hw + margin)))
+        # The head is graspable across its width whenever that fits the gripper (box or rounded head alike).
+        # Up to maqp 0.1 only half of the box heads (a coin flip) and no rounded head were labelled, which taught
+        # the networks that a graspable head was a miss. The coin is still drawn (and its old branch keeps its
+        # random jaw) so that every other random draw, hence every rendered image, is unchanged.
+        coin = rng.random() if (head_kind == "box" and hw + margin <= max_open) else None
+        if hw + margin <= max_open:
+            jaw_h = _jaw(rng, hw + margin) if coin is not None and coin < 0.5 else float(
+                np.clip(0.6 * (hw + margin), 0.012, min(0.035, hl + 0.01)))
+            g.append(GraspSpec(hx, 0.0, hh, np.pi / 2, hw + margin, jaw_h))
         x0, x1 = -Lh / 2, hx + hl / 2 + (0.01 if head_kind == "sphere" else 0.0)
         cx = (x0 + x1) / 2
         for p in parts:
