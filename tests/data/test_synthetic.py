@@ -342,3 +342,32 @@ def test_tool_heads_are_labelled_whenever_they_fit_the_gripper():
             seen[shape.params["head"]] += 1
         seen["too_wide"] += not on_head
     assert seen["sphere"] > 10 and seen["box"] > 30 and seen["too_wide"] > 10, seen
+
+
+def test_graspable_segments_are_labelled_densely():
+    """Along a graspable segment the labelled grasp centres are at most LINE_SPACING_JAW x jaw apart, so a grasp
+    anywhere on a handle overlaps a label (3-6 sparse labels per segment were drawn until 0.1), the filling draws
+    no random numbers, and parts too wide for the gripper stay unlabelled."""
+    from maqp.data.synth.shapes import LINE_SPACING_JAW, _line_grasps
+
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        x0, x1 = -rng.uniform(0.02, 0.1), rng.uniform(0.02, 0.1)
+        n = int(rng.integers(3, 6))
+        gs = _line_grasps(np.random.default_rng(seed + 1000), x0, x1, 0.0, 0.03, np.pi / 2, 0.04, n, 0.01, 0.10)
+        xs = np.array([g.x for g in gs])
+        assert np.all(np.diff(xs) > 0) and xs[0] == pytest.approx(x0) and xs[-1] == pytest.approx(x1)
+        gap = np.diff(xs) / np.minimum([g.jaw for g in gs[:-1]], [g.jaw for g in gs[1:]])
+        assert gap.max() <= LINE_SPACING_JAW + 1e-9 and len(gs) >= n
+        assert all(g.opening == pytest.approx(0.05) and abs(g.angle - np.pi / 2) < 0.2 for g in gs)
+    # same draws as the n sparse grasps alone: 2 per drawn grasp (angle jitter, jaw)
+    a, b = np.random.default_rng(7), np.random.default_rng(7)
+    _line_grasps(a, -0.1, 0.1, 0.0, 0.03, np.pi / 2, 0.04, 4, 0.01, 0.10)
+    for _ in range(4):
+        b.normal(0, 0.03), b.uniform(0.4, 0.8)
+    assert a.random() == b.random()
+    # an ellipse-like extent too wide in the middle: nothing labelled where the gripper cannot open enough
+    ext = lambda x: 0.12 - abs(x)  # noqa: E731
+    gs = _line_grasps(np.random.default_rng(0), -0.08, 0.08, 0.0, 0.03, np.pi / 2, 0.0, 5, 0.01, 0.10,
+                      extent_fun=ext)
+    assert gs and all(g.opening <= 0.10 + 1e-12 for g in gs) and all(abs(g.x) >= 0.03 - 1e-9 for g in gs)

@@ -91,18 +91,42 @@ def _jaw(rng: np.random.Generator, opening: float) -> float:
     return float(np.clip(rng.uniform(0.4, 0.8) * opening, 0.012, 0.035))
 
 
+#: along a graspable segment, neighbouring grasp centres are at most this fraction of their jaw size apart
+LINE_SPACING_JAW = 0.5
+
+
 def _line_grasps(rng, x0, x1, y, z, across_angle, extent, n, margin, max_open, zfun=None, extent_fun=None):
-    """Grasps centred at ``n`` points from (x0, y) to (x1, y) (rotated later by the caller if needed)."""
-    out = []
-    xs = np.linspace(x0, x1, n) if n > 1 else np.array([(x0 + x1) / 2])
-    for x in xs:
+    """Grasps across a graspable segment from (x0, y) to (x1, y) (rotated later by the caller if needed).
+
+    ``n`` grasps (evenly spaced, random angle jitter and jaw size) are drawn, then the segment is filled in
+    between neighbours (centres at most :data:`LINE_SPACING_JAW` × jaw apart, angle and jaw interpolated, the
+    opening recomputed from ``extent_fun``), so that every point along a graspable handle is covered by a label as
+    a human annotator would mark it; the filling draws no random numbers (the scene's other draws are unchanged).
+    """
+    def make(x: float, angle: float, jaw: float) -> GraspSpec | None:
         ext = extent if extent_fun is None else extent_fun(x)
         opening = ext + margin
         if opening > max_open or ext <= 0:
-            continue
+            return None
         zz = z if zfun is None else zfun(x)
-        out.append(GraspSpec(float(x), float(y), float(zz), float(across_angle + rng.normal(0, 0.03)),
-                             float(opening), _jaw(rng, opening)))
+        return GraspSpec(float(x), float(y), float(zz), float(angle), float(opening), float(jaw))
+
+    drawn = []
+    xs = np.linspace(x0, x1, n) if n > 1 else np.array([(x0 + x1) / 2])
+    for x in xs:
+        ext = extent if extent_fun is None else extent_fun(x)
+        if ext + margin > max_open or ext <= 0:
+            continue
+        angle = float(across_angle + rng.normal(0, 0.03))
+        drawn.append(make(float(x), angle, _jaw(rng, ext + margin)))
+    out = drawn[:1]
+    for a, b in zip(drawn[:-1], drawn[1:]):
+        k = int(np.ceil(abs(b.x - a.x) / (LINE_SPACING_JAW * min(a.jaw, b.jaw)))) - 1
+        for t in np.linspace(0.0, 1.0, k + 2)[1:-1]:
+            g = make(a.x + t * (b.x - a.x), a.angle + t * (b.angle - a.angle), a.jaw + t * (b.jaw - a.jaw))
+            if g is not None:
+                out.append(g)
+        out.append(b)
     return out
 
 
