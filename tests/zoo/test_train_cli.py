@@ -54,3 +54,22 @@ def test_zoo_train_two_steps_and_install(heldout_folder, tmp_path, monkeypatch):
         "zoo", "train", "ggcnn_synth_rgbd", "--data", str(heldout_folder), "--crop-dir", str(tmp_path / "c"),
         "--out", str(tmp_path / "run2"), "--steps", "300", "--quiet"])
     assert res.exit_code == 2 and "multiple" in res.output
+
+
+def test_zoo_train_refuses_scenes_with_old_labels(heldout_folder, tmp_path):
+    """A `maqp data synth` folder rendered under other labelling rules (maqp 0.1: no 'labels' key) is refused,
+    naming the folder and the command that re-renders it; the scenes written now carry the recipes' version."""
+    import shutil
+
+    from maqp.zoo import TRAIN_DATA
+
+    assert json.loads((heldout_folder / "scenes.json").read_text())["labels"] == TRAIN_DATA["labels"]
+    old = tmp_path / "old"
+    shutil.copytree(heldout_folder, old)
+    doc = json.loads((old / "scenes.json").read_text())
+    del doc["labels"]
+    (old / "scenes.json").write_text(json.dumps(doc))
+    res = CliRunner().invoke(build_app(), ["zoo", "train", "ggcnn_synth_rgbd", "--data", str(old), "--out",
+                                           str(tmp_path / "run"), "--steps", "2", "--quiet"])
+    assert res.exit_code != 0 and "version 1" in res.output and "maqp data synth" in res.output
+    assert not (tmp_path / "run").exists() and not (tmp_path / "old_c320").exists()

@@ -92,7 +92,11 @@ def write_synthetic(out: Path, num: int, seed: int, clutter: bool, hands: str, h
             progress(k + 1, num)
     import dataclasses
 
-    doc = {"format": "maqp-synthetic/1", "layout": "cornell", "num": num, "seed": seed, "clutter": clutter,
+    import maqp
+    from maqp.data.synth.shapes import LABELS_VERSION
+
+    doc = {"format": "maqp-synthetic/1", "maqp": maqp.__version__, "labels": LABELS_VERSION, "layout": "cornell",
+           "num": num, "seed": seed, "clutter": clutter,
            "hands": hands, "hand_probability": hand_probability, "noise": noise, "depth_fill": depth_fill,
            "config": dataclasses.asdict(cfg), "intrinsics": intr.to_dict(), "scenes": scenes}
     tmp = out / "scenes.json.tmp"

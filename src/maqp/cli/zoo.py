@@ -103,6 +103,23 @@ def evaluate_cmd(
             typer.echo(f"O-ACC {k} {_pct(res[f'o_acc_{k}'])} ({res[k]['successes']}/{res[k]['n']})")
 
 
+def _check_label_version(data: Path, want: int) -> None:
+    """Refuse a ``maqp data synth`` folder whose grasp labels follow other rules than the zoo recipes'."""
+    import json
+
+    doc_path = data / "scenes.json"
+    if not doc_path.is_file():
+        return  # not a maqp data synth folder: the user's own Cornell-layout scenes
+    try:
+        have = json.loads(doc_path.read_text()).get("labels", 1)
+    except (OSError, ValueError) as e:
+        raise MaqpError(f"{doc_path}: unreadable ({e}); re-render the folder with `maqp data synth`") from e
+    if have != want:
+        raise MaqpError(f"{data} holds grasp labels of version {have} (scenes.json 'labels'), the zoo recipes use "
+                        f"version {want}: re-render it with `maqp data synth --out DIR --num 1500 --seed 1` "
+                        "(the images stay the same, the labels change)")
+
+
 @zoo_app.command("train")
 def train_cmd(
     name: str = typer.Argument(..., help="Zoo model name (see `maqp zoo list`)."),
@@ -133,6 +150,7 @@ def train_cmd(
         r = get_recipe(name)
         run = out if out is not None else Path("runs") / "zoo" / name
         crops = crop_dir if crop_dir is not None else data.with_name(data.name + f"_c{TRAIN_DATA['crop']}")
+        _check_label_version(data, TRAIN_DATA["labels"])
         if not quiet:
             typer.echo(f"cropping {data} -> {crops}", err=True)
         crop_scene_folder(data, crops, TRAIN_DATA["crop"])

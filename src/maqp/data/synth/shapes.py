@@ -91,6 +91,11 @@ def _jaw(rng: np.random.Generator, opening: float) -> float:
     return float(np.clip(rng.uniform(0.4, 0.8) * opening, 0.012, 0.035))
 
 
+#: version of the grasp labelling rules, recorded in ``scenes.json`` (``labels``): 1 = maqp 0.1 (3-6 sparse grasps per
+#: segment, rounded tool heads never and box heads half the time labelled); 2 = maqp 0.2 (dense segments, every
+#: tool head that fits the gripper). The rendered images are the same under both.
+LABELS_VERSION = 2
+
 #: along a graspable segment, neighbouring grasp centres are at most this fraction of their jaw size apart
 LINE_SPACING_JAW = 0.5
 
