@@ -14,8 +14,8 @@ from tests.zoo.conftest import N_HELDOUT as N_SCENES
 
 #: name -> floor on the first N_SCENES scenes (full 200-scene figure in the comment)
 FIRST_SCENES_FLOOR = {
-    "ggcnn2_synth_rgbd": 0.60,  # measured 0.75 (15/20) on these scenes; 0.81 on all 200
-    "grconvnet_synth_rgbd_ch16": 0.65,  # measured 0.80 (16/20) on these scenes; 0.80 on all 200
+    "ggcnn2_synth_rgbd": 0.70,  # measured 0.90 (18/20) on these scenes; 0.835 on all 200
+    "grconvnet_synth_rgbd_ch16": 0.70,  # measured 0.90 (18/20) on these scenes; 0.85 on all 200
 }
 
 BUNDLED = [r.name for r in recipes() if r.bundled and (ZOO_DIR / f"{r.name}.safetensors").is_file()]

@@ -541,7 +541,11 @@ def model_card(name: str, weights: str | os.PathLike[str]) -> str:
         f"{r.batch_size}, {r.loss} loss (sum of the four maps), random rotation + zoom, dropout as the paper, seed "
         f"{r.seed}, width normaliser {meta.get('width_scale_train')} px, validation O-ACC every "
         f"{r.steps_per_epoch} steps (best kept).",
-        f"* Steps: {z.get('steps')} (batch {r.batch_size}); best validation O-ACC {_pct(z.get('val_o_acc'))} at step "
+        f"* Steps: {z.get('steps')} (batch {r.batch_size})"
+        + (f" = {z['main_steps']} at lr {r.lr:g} + {z['anneal_steps']} at lr {r.anneal_lr:g} (the low-rate stage "
+           f"starts from the first stage's best weights; best validation O-ACC of that stage "
+           f"{_pct(z.get('anneal_best_val_o_acc', z.get('val_o_acc')))})" if z.get("anneal_steps") else "")
+        + f"; best validation O-ACC {_pct(z.get('val_o_acc'))} at step "
         f"{z.get('best_step', '–')}; training time {('%.0f min' % (train_s / 60)) if train_s else '–'} wall-clock "
         f"on a shared 2-core CPU{(' (' + cpu + ')') if cpu else ''}.",
         "",

@@ -13,7 +13,9 @@ cores) is produced on demand with
 Training data (all recipes): ``maqp data synth --out DIR --num 1500 --seed 1`` (single object, no hand), cropped
 to 320×320 windows around the grasp centre (:func:`maqp.experiments.zoo.crop_scene_folder`; the network crops are
 the same windows as on the full frames), seeded 90/10 split (123) for validation; held-out evaluation on fresh
-seeds (:data:`HELDOUT_SEEDS`).
+seeds (:data:`HELDOUT_SEEDS`). The grasp labels are those of maqp 0.2 (``labels`` 2 in ``scenes.json``: dense
+rectangles along every graspable segment and on every tool head that fits the gripper); the 0.1 zoo was trained and
+scored with the sparser version-1 labels.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ ZOO_PREFIX = "zoo:"
 #: seeds of the held-out synthetic evaluation sets (200 scenes each): single object, clutter, single object + hand
 HELDOUT_SEEDS = {"single": 1001, "clutter": 1002, "hands": 1003}
 #: the training scenes every recipe uses (``maqp data synth --num 1500 --seed 1``, hand-free, one object)
-TRAIN_DATA = {"num_scenes": 1500, "seed": 1, "clutter": False, "hands": "none", "crop": 320}
+TRAIN_DATA = {"num_scenes": 1500, "seed": 1, "clutter": False, "hands": "none", "crop": 320, "labels": 2}
 
 
 @dataclass(frozen=True)
@@ -96,9 +98,8 @@ class ZooRecipe:
 
 
 _RECIPES: tuple[ZooRecipe, ...] = (
-    ZooRecipe("ggcnn2_synth_rgbd", "ggcnn2", None, steps=2000, note="GG-CNN2, 300 px crops"),
-    ZooRecipe("ggcnn_synth_rgbd", "ggcnn", None, steps=1500, anneal_steps=500, bundled=False,
-              note="GG-CNN, 300 px crops"),
+    ZooRecipe("ggcnn2_synth_rgbd", "ggcnn2", None, steps=1750, anneal_steps=250, note="GG-CNN2, 300 px crops"),
+    ZooRecipe("ggcnn_synth_rgbd", "ggcnn", None, steps=1500, anneal_steps=500, bundled=False, note="GG-CNN, 300 px crops"),
     ZooRecipe("grconvnet_synth_rgbd_ch16", "grconvnet", 16, steps=1750, anneal_steps=250,
               note="GR-ConvNet at channel_size 16 (32 is ~4x the CPU cost per step)"),
     ZooRecipe("fcgnet_synth_rgbd", "fcgnet", None, steps=1000, anneal_steps=250, bundled=False, fp16=True,
