@@ -16,6 +16,7 @@ from tests.zoo.conftest import N_HELDOUT as N_SCENES
 FIRST_SCENES_FLOOR = {
     "ggcnn2_synth_rgbd": 0.70,  # measured 0.90 (18/20) on these scenes; 0.835 on all 200
     "grconvnet_synth_rgbd_ch16": 0.70,  # measured 0.90 (18/20) on these scenes; 0.85 on all 200
+    "fcgnet_synth_rgbd": 0.70,  # measured 0.95 (19/20) on these scenes; 0.855 on all 200
 }
 
 BUNDLED = [r.name for r in recipes() if r.bundled and (ZOO_DIR / f"{r.name}.safetensors").is_file()]

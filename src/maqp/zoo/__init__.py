@@ -102,7 +102,7 @@ _RECIPES: tuple[ZooRecipe, ...] = (
     ZooRecipe("ggcnn_synth_rgbd", "ggcnn", None, steps=1500, anneal_steps=500, bundled=False, note="GG-CNN, 300 px crops"),
     ZooRecipe("grconvnet_synth_rgbd_ch16", "grconvnet", 16, steps=1750, anneal_steps=250,
               note="GR-ConvNet at channel_size 16 (32 is ~4x the CPU cost per step)"),
-    ZooRecipe("fcgnet_synth_rgbd", "fcgnet", None, steps=1000, anneal_steps=250, bundled=False, fp16=True,
+    ZooRecipe("fcgnet_synth_rgbd", "fcgnet", None, steps=1750, anneal_steps=250, fp16=True,
               note="FCG-Net (2.2 M params, float16 storage)"),
     ZooRecipe("seresunet_synth_rgbd", "seresunet", None, steps=5000, bundled=False, fp16=True,
               note="SE-ResUNet (16.4 M params): produced on demand by `maqp zoo train`"),
