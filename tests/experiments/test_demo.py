@@ -154,23 +154,42 @@ def test_patch_network_mismatch_is_refused(tmp_path, tiny_net) -> None:
     assert not (tmp_path / "out" / "summary.json").exists()
 
 
+def _on_demand_entry() -> tuple[str, str]:
+    """A zoo recipe whose weights are not bundled (the stand-in below must not be shadowed by a bundled file):
+    the cheapest such architecture, name and arch; ('', '') when every recipe is bundled."""
+    from maqp.zoo import ZOO_DIR, recipes
+
+    free = [r for r in recipes() if not (ZOO_DIR / f"{r.name}.safetensors").is_file()]
+    if not free:
+        return "", ""
+    order = ("ggcnn", "ggcnn2", "grconvnet", "fcgnet", "seresunet")
+    r = min(free, key=lambda r: order.index(r.arch) if r.arch in order else len(order))
+    return r.name, r.arch
+
+
+ON_DEMAND, ON_DEMAND_ARCH = _on_demand_entry()
+
+
 @pytest.fixture(scope="module")
 def standin_zoo(tmp_path_factory) -> Path:
     """A user zoo folder (``$MAQP_ZOO_DIR``) holding a random-weight stand-in for the on-demand zoo entry
-    ``fcgnet_synth_rgbd`` (96-px input) and a patch for it in ``patches/`` (as ``bundle_patch`` writes it)."""
+    ``ON_DEMAND`` (96-px input) and a patch for it in ``patches/`` (as ``bundle_patch`` writes it)."""
     from maqp.experiments.demo import bundle_patch
     from maqp.models import create_model
     from maqp.patch import init_patches, save_patch
     from maqp.weights import save_weights, sha256_file
 
+    if not ON_DEMAND:
+        pytest.skip("every zoo recipe is bundled: no on-demand entry to stand in for")
     d = tmp_path_factory.mktemp("userzoo")
     torch.manual_seed(1)
-    w = d / "fcgnet_synth_rgbd.safetensors"
-    save_weights(w, create_model("fcgnet").state_dict(), {"arch": "fcgnet", "in_channels": 4, "input_size": SIZE})
+    w = d / f"{ON_DEMAND}.safetensors"
+    save_weights(w, create_model(ON_DEMAND_ARCH).state_dict(),
+                 {"arch": ON_DEMAND_ARCH, "in_channels": 4, "input_size": SIZE})
     save_patch(d / "src_patch", init_patches(SIZE, generator=torch.Generator().manual_seed(1)),
-               {"network": {"arch": "fcgnet", "weights_sha256": sha256_file(w), "in_channels": 4,
+               {"network": {"arch": ON_DEMAND_ARCH, "weights_sha256": sha256_file(w), "in_channels": 4,
                             "input_size": SIZE}})
-    bundle_patch(d / "src_patch", "fcgnet_synth_rgbd", out_dir=d / "patches", weights=w)
+    bundle_patch(d / "src_patch", ON_DEMAND, out_dir=d / "patches", weights=w)
     return d
 
 
@@ -179,8 +198,8 @@ def test_user_zoo_patch_is_found_and_heldout_seed_must_differ_from_training_seed
     from maqp.experiments.demo import zoo_train_seed
 
     monkeypatch.setenv("MAQP_ZOO_DIR", str(standin_zoo))
-    name = "fcgnet_synth_rgbd"
-    assert "fcgnet_synth_rgbd" in list_bundled_patches()
+    name = ON_DEMAND
+    assert name in list_bundled_patches()
     assert bundled_patch_path(name) == standin_zoo / "patches" / f"{name}.safetensors"
     plan = prepare_demo(DemoConfig(model=name, threads=1), tmp_path / "ok")
     assert plan.network["source"] == "zoo" and plan.patch_info["source"] == "bundled"
@@ -202,7 +221,7 @@ def test_patch_check_survives_a_zoo_export_and_refuses_other_weights(tmp_path, s
     from maqp.models import create_model
     from maqp.weights import load_model, save_weights, sha256_file
 
-    name = "fcgnet_synth_rgbd"
+    name = ON_DEMAND
     src = standin_zoo / f"{name}.safetensors"
     patch = standin_zoo / "patches" / f"{name}.safetensors"
     m = load_model(src)
@@ -216,14 +235,15 @@ def test_patch_check_survives_a_zoo_export_and_refuses_other_weights(tmp_path, s
         monkeypatch.setenv("MAQP_ZOO_DIR", str(zoo))
         (zoo / "patches").mkdir()
         (zoo / "patches" / patch.name).write_bytes(patch.read_bytes())
-        (zoo / "patches" / "fcgnet_synth_rgbd.json").write_bytes(patch.with_suffix(".json").read_bytes())
+        (zoo / "patches" / f"{name}.json").write_bytes(patch.with_suffix(".json").read_bytes())
         plan = prepare_demo(DemoConfig(model=name, threads=1), tmp_path / "out")
         assert plan.patch_info["source"] == "bundled", fp16
     # other weights of the same architecture: refused, naming the file
     torch.manual_seed(5)
     other = tmp_path / "other" / f"{name}.safetensors"
     other.parent.mkdir()
-    save_weights(other, create_model("fcgnet").state_dict(), {"arch": "fcgnet", "in_channels": 4, "input_size": SIZE})
+    save_weights(other, create_model(ON_DEMAND_ARCH).state_dict(),
+                 {"arch": ON_DEMAND_ARCH, "in_channels": 4, "input_size": SIZE})
     with pytest.raises(ConfigError, match="other weights"):
         prepare_demo(DemoConfig(weights=str(other), patch=str(patch)), tmp_path / "out")
     from maqp.experiments.demo import bundle_patch
