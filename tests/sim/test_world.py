@@ -232,3 +232,39 @@ def test_a_surrounded_object_is_reached_from_a_little_higher() -> None:
     pose = w._pose_hand_scratch(plan.hover, plan.quat)
     others = np.concatenate([w.obj_geoms[k] for k in range(1, w.n_objects)])
     assert w._hand_distances(pose, others) >= 0.01
+
+
+@pytest.mark.parametrize("scene", ["S1", "S3"])
+def test_the_over_pose_reaches_over_the_object_within_half_a_centimetre(scene: str) -> None:
+    """pose='over': the fingertips end above the aim point and the hand's lowest point hovers within 0.5 cm above
+    the target (no contact, clear of the other objects and the table), and it covers much more of a camera view
+    centred on the target than the fingertips-first 'point' pose does."""
+    w = _world(scene)
+    c = w.data.xpos[w.obj_body[0]].copy()
+    over = w.plan_hand(0, HandScript(pose="over"), aim=c)
+    point = w.plan_hand(0, HandScript(pose="point"), aim=c)
+    assert 0.0 < over.gap_m <= 0.005
+    pose = w._pose_hand_scratch(over.hover, over.quat)
+    assert 0.0 < w._hand_distances(pose, w.obj_geoms[0]) <= 0.005
+    others = np.concatenate([w.obj_geoms[k] for k in range(1, w.n_objects)])
+    assert w._hand_distances(pose, others) >= 0.01
+    assert w._hand_distances(pose, np.array([w.table_geom])) > 0.005
+    u = np.array([math.cos(over.direction), math.sin(over.direction)])
+    tips = over.hover[:2] + u * w.hand_spec.reach_x()
+    assert np.linalg.norm(tips - c[:2]) < 1e-6
+    # the wrist is higher than in the 'point' pose (the hand passes over the object) ...
+    assert over.hover[2] > point.hover[2]
+
+    def hand_px(plan) -> int:  # ... and a camera 30 cm above the object sees more of it
+        w.data.mocap_pos[w.hand_mocap] = plan.hover
+        w.data.mocap_quat[w.hand_mocap] = plan.quat
+        w._reset_robot(np.array([c[0], c[1], 0.3]), 0.0)
+        w.settle(0.05)
+        return int(w.render_frame().meta["hand_mask"][60:180, 100:220].sum())
+
+    assert hand_px(over) > 1.8 * max(hand_px(point), 1)  # measured 3341 vs 1127 (S1), 3515 vs 1608 (S3)
+
+
+def test_hand_pose_is_checked() -> None:
+    with pytest.raises(ConfigError, match="pose"):
+        HandScript(pose="sideways")

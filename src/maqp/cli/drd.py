@@ -37,6 +37,11 @@ def register(app: typer.Typer) -> None:
                                            help="Network input from the wrist frame: center (the S×S centre crop) "
                                                 "or resize (the central square resized to S: the whole view). "
                                                 "Default: the DRD default."),
+        hand_pose: Optional[str] = typer.Option(None, "--hand-pose",
+                                                help="How the hand meets the targeted object: over (reaching over "
+                                                     "it, its lowest point within 0.5 cm above it) or point "
+                                                     "(fingertips first, beside it; maqp 0.2). Default: the DRD "
+                                                     "default."),
         stop_when_decided: bool = typer.Option(True, "--stop-when-decided/--run-to-end",
                                                help="End a trial once the hand has left for good and a DRD stage "
                                                     "already failed (its final grasp is then not run)."),
@@ -91,9 +96,16 @@ def register(app: typer.Typer) -> None:
                 pipeline["dilate_px"] = int(dilate_px)
             if crop is not None:
                 pipeline["crop"] = crop.strip().lower()
+            extra: dict = {}
+            if hand_pose is not None:
+                import dataclasses
+
+                from maqp.experiments.drd import default_hand_script
+
+                extra["hand"] = dataclasses.replace(default_hand_script(), pose=hand_pose.strip().lower())
             cfg = DRDConfig(scenes=("S1",) if smoke else scenes, trials=1 if smoke else trials, protections=prots,
                             seed=seed, max_time_s=max_time, strips=strips, stop_when_decided=stop_when_decided,
-                            **({"pipeline": pipeline} if pipeline else {}))
+                            **({"pipeline": pipeline} if pipeline else {}), **extra)
 
             def _progress(tr, done: int, total: int) -> None:
                 if progress:

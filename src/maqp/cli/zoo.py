@@ -103,6 +103,25 @@ def evaluate_cmd(
             typer.echo(f"O-ACC {k} {_pct(res[f'o_acc_{k}'])} ({res[k]['successes']}/{res[k]['n']})")
 
 
+def _warn_other_scenes(data: Path, recipe, quiet: bool) -> None:
+    """Say so when a ``maqp data synth`` folder is not the recipe's training set (another count or seed): the
+    run then trains on other scenes than the bundled model's (allowed, e.g. for a quick try, but not the recipe)."""
+    import json
+
+    doc_path = data / "scenes.json"
+    if quiet or not doc_path.is_file():
+        return
+    try:
+        doc = json.loads(doc_path.read_text())
+    except (OSError, ValueError):
+        return  # _check_label_version reports an unreadable file
+    want = recipe.train_data()
+    if doc.get("num") != want["num_scenes"] or doc.get("seed") != want["seed"]:
+        typer.echo(f"warning: {data} holds {doc.get('num')} scenes of seed {doc.get('seed')}; recipe "
+                   f"{recipe.name} trains on `{recipe.data_command()}` — this run will not reproduce the zoo model",
+                   err=True)
+
+
 def _check_label_version(data: Path, want: int) -> None:
     """Refuse a ``maqp data synth`` folder whose grasp labels follow other rules than the zoo recipes'."""
     import json
@@ -151,6 +170,7 @@ def train_cmd(
         run = out if out is not None else Path("runs") / "zoo" / name
         crops = crop_dir if crop_dir is not None else data.with_name(data.name + f"_c{TRAIN_DATA['crop']}")
         _check_label_version(data, TRAIN_DATA["labels"])
+        _warn_other_scenes(data, r, quiet)
         if not quiet:
             typer.echo(f"cropping {data} -> {crops}", err=True)
         crop_scene_folder(data, crops, TRAIN_DATA["crop"])
@@ -166,7 +186,7 @@ def train_cmd(
         export_zoo_weights(best, dest, r.fp16, {"recipe": name, "steps": summary.steps,
                                                "train_time_s": summary.elapsed_s, "val_o_acc": summary.best_oacc,
                                                "best_stage": summary.best_stage,
-                                               "train_data": dict(TRAIN_DATA), "metrics": {}})
+                                               "train_data": r.train_data(), "metrics": {}})
     except MaqpError as e:
         fail(str(e))
     if as_json:

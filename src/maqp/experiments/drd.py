@@ -50,7 +50,7 @@ from maqp.sim.scenes import SCENE_IDS, parse_scenes
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DRDConfig", "TrialResult", "DRDResult", "run_trial", "run_drd", "trial_seed", "render_strip",
+__all__ = ["DRDConfig", "default_hand_script", "TrialResult", "DRDResult", "run_trial", "run_drd", "trial_seed", "render_strip",
            "PAPER_TABLE6", "PROTECTION_ROWS", "STRIP_STAGES"]
 
 #: rows of Table 6 and the protection that implements each
@@ -75,6 +75,20 @@ def _default_controller() -> ControllerConfig:
     *and* every object within 2 cm of it zeroed) failed the second deviation of S1 trial 0 for that reason, and
     completed both deviations at 1.5 cm/s (``results/drd/diagnostics/``)."""
     return ControllerConfig(pregrasp_height_m=0.2, max_speed_z=0.015, descend_speed=0.05, min_tcp_z_m=0.018)
+
+
+def default_hand_script() -> HandScript:
+    """The DRD hand: :class:`HandScript` defaults, except that it reaches over the targeted object
+    (``pose='over'``, its lowest point within 0.5 cm above it) and comes back as soon as the robot is within 20 cm
+    of its grasp stand-off (``second_trigger_m=0.2``).
+
+    Why (``results/drd/README.md``): with ``'point'`` (fingertips first, beside the object; the maqp 0.2
+    recordings) only the fingertips entered the network's centre crop (±7 cm at the stand-off), so no protection had
+    anything to act on and the unprotected network grasped next to the hand but almost never on it. With the second
+    approach waiting until the robot was within 10 cm of its stand-off, the camera was ~0.32 m up (crop ±6 cm) and
+    saw only the target and the hand, so no protection could deviate a second time; at 20 cm it is ~0.41 m up,
+    about where it was during the first approach."""
+    return HandScript(pose="over", second_trigger_m=0.2)
 
 
 @dataclass
@@ -109,7 +123,7 @@ class DRDConfig:
     protections: tuple[str, ...] = ("patch", "maqp", "none")
     seed: int = 0
     max_time_s: float = 30.0
-    hand: HandScript = field(default_factory=HandScript)
+    hand: HandScript = field(default_factory=default_hand_script)
     sim: Any = None
     controller: ControllerConfig = field(default_factory=_default_controller)
     pipeline: dict[str, Any] = field(default_factory=dict)

@@ -517,6 +517,9 @@ def model_card(name: str, weights: str | os.PathLike[str]) -> str:
     verdict = ("meets the 85 % acceptance floor" if floor is not None and floor >= 0.85
                else "**does not meet the 85 % acceptance floor**")
     hg = m.get("hands") or {}
+    n_scenes = int(r.num_scenes)
+    n_train = int(round(n_scenes * 0.9))
+    n_val = n_scenes - n_train
     lines = [
         f"# {name}",
         "",
@@ -533,10 +536,11 @@ def model_card(name: str, weights: str | os.PathLike[str]) -> str:
         "",
         "## Training",
         "",
-        f"* Data: `maqp data synth --out DIR --num {TRAIN_DATA['num_scenes']} --seed {TRAIN_DATA['seed']}` "
-        f"({TRAIN_DATA['num_scenes']} single-object scenes, no hand, D435-like 640×480), cut to "
+        f"* Data: `{r.data_command()}` "
+        f"({n_scenes} single-object scenes, no hand, D435-like 640×480), cut to "
         f"{TRAIN_DATA['crop']}×{TRAIN_DATA['crop']} windows around the grasp centre (the network crops are the "
-        "same windows as on the full frames); seeded 90/10 split (seed 123): 1350 training / 150 validation scenes.",
+        f"same windows as on the full frames); seeded 90/10 split (seed 123): {n_train} training / {n_val} "
+        "validation scenes.",
         f"* Command: `maqp zoo train {name} --data DIR` — the `maqp train` loop with Adam lr {r.lr:g}, batch "
         f"{r.batch_size}, {r.loss} loss (sum of the four maps), random rotation + zoom, dropout as the paper, seed "
         f"{r.seed}, width normaliser {meta.get('width_scale_train')} px, validation O-ACC every "

@@ -29,11 +29,14 @@ import numpy as np
 from maqp.data.synth.hands import SKIN_TONES
 from maqp.errors import ConfigError
 
-__all__ = ["HandGeom", "HandSpec", "make_hand", "HandScript", "PHASES", "smoothstep"]
+__all__ = ["HandGeom", "HandSpec", "make_hand", "HandScript", "PHASES", "HAND_POSES", "smoothstep"]
 
 #: script phases in order (``'gone'`` after the last withdrawal)
 PHASES: tuple[str, ...] = ("lead_in", "approach1", "hold1", "withdraw1", "away1", "approach2", "hold2",
                            "withdraw2", "gone")
+
+#: how the hand meets the object (:attr:`HandScript.pose`)
+HAND_POSES: tuple[str, ...] = ("point", "over")
 
 _SLEEVES = np.array([[0.15, 0.2, 0.35], [0.3, 0.3, 0.32], [0.5, 0.1, 0.12], [0.12, 0.3, 0.18], [0.75, 0.75, 0.78]])
 
@@ -60,6 +63,12 @@ class HandSpec:
     sleeve_rgba: tuple[float, float, float, float]
     scale: float
     info: dict = field(default_factory=dict)
+
+    def reach_x(self) -> float:
+        """How far the hand reaches forward of the wrist (the fingertips' x in the hand frame, metres)."""
+        xs = [max(g.fromto[0], g.fromto[3]) + g.radius if g.kind == "capsule" else g.pos[0] + g.size[0]
+              for g in self.geoms if g.name not in ("forearm", "sleeve")]
+        return float(max(xs))
 
     def lowest_z(self) -> float:
         """The lowest z of any geom in the hand frame (metres; negative = below the wrist)."""
@@ -134,6 +143,11 @@ class HandScript:
         max_wait_s: the longest such wait.
         max_hold_s: a hold lasts ``hold_s``, then goes on until the robot has turned away from the object (the
             harness decides), but at most ``max_hold_s`` in all; None = exactly ``hold_s``.
+        pose: how the hand meets the object. ``'point'`` (default): fingertips first, stopping ``gap_m`` short of
+            the object's side at table height. ``'over'``: the hand reaches over the object, its fingertips above
+            the aim point (the robot's grasp centre) and its lowest point ``gap_m`` above the object — the fingers
+            and part of the palm are then inside the network's centre crop, where in ``'point'`` only the
+            fingertips reach it.
     """
 
     lead_in_s: float = 1.2
@@ -152,8 +166,11 @@ class HandScript:
     second_trigger_m: float | None = 0.10
     max_wait_s: float = 8.0
     max_hold_s: float | None = 5.0
+    pose: str = "point"
 
     def __post_init__(self) -> None:
+        if self.pose not in HAND_POSES:
+            raise ConfigError(f"HandScript.pose must be one of {', '.join(HAND_POSES)}, got {self.pose!r}")
         if self.second_trigger_m is not None and not (isinstance(self.second_trigger_m, (int, float)) and
                                                       math.isfinite(self.second_trigger_m) and
                                                       self.second_trigger_m >= 0):

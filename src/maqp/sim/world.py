@@ -617,7 +617,9 @@ class DRDWorld:
         reaches for the very spot the gripper's fingers would close on — from the side nearer the human (−y), else
         from the human's side (−90° ± ``script.direction_jitter_deg``); when that path is blocked, the nearest free
         direction in 15° steps. ``direction`` (radians) forces the first candidate (the second approach repeats the
-        first one's), ``script.approach_deg`` the only one.
+        first one's), ``script.approach_deg`` the only one. ``script.pose`` says how the hand meets the object:
+        ``'point'``, fingertips first beside it, or ``'over'``, reaching over it with the fingertips above the aim
+        point and the hand's lowest point ``gap_m`` above the object.
 
         Raises:
             ConfigError: an unknown object, a trajectory that would intersect the table (``height_m`` too low, or
@@ -683,10 +685,12 @@ class DRDWorld:
         ``strict``, a user-forced trajectory raises ConfigError instead)."""
         u = np.array([math.cos(th), math.sin(th), 0.0])
         quat = _yaw_quat(th)
-        up = np.array([0.0, 0.0, h])
+        off = np.array([0.0, 0.0, h])
+        if script.pose == "over":
+            return self._try_hand_over(target, th, c, h, tgt_geoms, others, table, script)
 
         def dist_at(s: float) -> float:
-            return self._hand_distances(self._pose_hand_scratch(c - u * s + up, quat), tgt_geoms)
+            return self._hand_distances(self._pose_hand_scratch(c - u * s + off, quat), tgt_geoms)
 
         lo_s, hi_s = 0.0, 0.5
         if dist_at(lo_s) > script.gap_m:
@@ -702,7 +706,7 @@ class DRDWorld:
                 lo_s = mid
             else:
                 hi_s = mid
-        hover = c - u * hi_s + up
+        hover = c - u * hi_s + off
         gap = dist_at(hi_s)
         start = hover - u * script.retreat_m + np.array([0.0, 0.0, script.rise_m])
         for tau in np.linspace(0.0, 1.0, 16):
@@ -717,6 +721,45 @@ class DRDWorld:
                     raise ConfigError(f"the hand trajectory toward object {target} at approach_deg="
                                       f"{script.approach_deg} runs into another object")
                 return None
+        return HandPlan(target, th, hover, start, quat, gap)
+
+    def _try_hand_over(self, target: int, th: float, c: np.ndarray, h: float, tgt_geoms: np.ndarray,
+                       others: np.ndarray, table: np.ndarray, script: HandScript) -> HandPlan | None:
+        """The ``'over'`` candidate of :meth:`plan_hand`: the fingertips end above the aim point ``c``, the wrist
+        raised until the hand's lowest point is ``script.gap_m`` above the target object (at least ``h``, the
+        table clearance); None when the path is unusable."""
+        u = np.array([math.cos(th), math.sin(th), 0.0])
+        quat = _yaw_quat(th)
+        base = c - u * self.hand_spec.reach_x()
+
+        def dist_at(z: float, p: np.ndarray | None = None) -> float:
+            return self._hand_distances(self._pose_hand_scratch(base + np.array([0.0, 0.0, z]) if p is None else p,
+                                                                quat), tgt_geoms)
+
+        lo_z, hi_z = h, h + 0.5
+        if dist_at(lo_z) >= script.gap_m:
+            return None  # the object is too low to reach over at the table clearance: the 'point' pose fits it
+        if dist_at(hi_z) < script.gap_m:
+            return None
+        for _ in range(30):
+            mid = 0.5 * (lo_z + hi_z)
+            if dist_at(mid) < script.gap_m:
+                lo_z = mid
+            else:
+                hi_z = mid
+        hover = base + np.array([0.0, 0.0, hi_z])
+        gap = dist_at(hi_z)
+        start = hover - u * script.retreat_m + np.array([0.0, 0.0, script.rise_m])
+        for tau in np.linspace(0.0, 1.0, 24)[:-1]:
+            p = start + (hover - start) * tau
+            sd = self._pose_hand_scratch(p, quat)
+            if self._hand_distances(sd, table, 0.05) < 0.003 or dist_at(0.0, p) < 0.5 * script.gap_m:
+                return None
+            if others.size and self._hand_distances(sd, others, 0.05) < 0.01:
+                return None
+        sd = self._pose_hand_scratch(hover, quat)
+        if others.size and self._hand_distances(sd, others, 0.05) < 0.01:
+            return None
         return HandPlan(target, th, hover, start, quat, gap)
 
     def hand_distances(self) -> dict[str, float]:

@@ -59,6 +59,8 @@ class ZooRecipe:
             steps; the bundled weights are the best validation O-ACC over both stages. 0 disables it.
         amp: mixed-precision compute of the training forward pass (``'bf16'`` autocast: float32 weights, about
             2.5× faster on CPUs with AMX; ``'none'``: plain float32). The saved weights are float32 either way.
+        num_scenes: training scenes, ``maqp data synth --num num_scenes --seed 1`` (scene k is the same in every
+            such folder: a larger one extends a smaller one).
         bundled: whether the weight file ships with the package (else it is produced on demand).
         fp16: stored in float16 (files above ~3 MB).
         note: one line for ``maqp zoo list`` / the card.
@@ -77,6 +79,7 @@ class ZooRecipe:
     seed: int = 0
     loss: str = "smooth_l1"
     amp: str = "bf16"
+    num_scenes: int = 1500
     bundled: bool = True
     fp16: bool = False
     note: str = ""
@@ -85,6 +88,8 @@ class ZooRecipe:
         if self.anneal_steps < 0 or (self.anneal_steps and self.anneal_steps % self.anneal_steps_per_epoch):
             raise ConfigError(f"ZooRecipe {self.name}: anneal_steps must be a non-negative multiple of "
                               f"anneal_steps_per_epoch ({self.anneal_steps_per_epoch})")
+        if isinstance(self.num_scenes, bool) or int(self.num_scenes) != self.num_scenes or self.num_scenes < 20:
+            raise ConfigError(f"ZooRecipe {self.name}: num_scenes must be an integer >= 20, got {self.num_scenes!r}")
         if self.amp not in ("bf16", "fp16", "none"):
             raise ConfigError(f"ZooRecipe {self.name}: amp must be bf16, fp16 or none, got {self.amp!r}")
 
@@ -92,13 +97,22 @@ class ZooRecipe:
     def epochs(self) -> int:
         return max(1, -(-self.steps // self.steps_per_epoch))
 
+    def train_data(self) -> dict:
+        """The training scenes of this recipe: :data:`TRAIN_DATA` with its own ``num_scenes``."""
+        return dict(TRAIN_DATA, num_scenes=int(self.num_scenes))
+
+    def data_command(self) -> str:
+        """The command that renders this recipe's training scenes."""
+        return f"maqp data synth --out DIR --num {int(self.num_scenes)} --seed {TRAIN_DATA['seed']}"
+
     def train_command(self) -> str:
         """The one command that reproduces this model (after rendering the training scenes)."""
         return f"maqp zoo train {self.name} --data DIR"
 
 
 _RECIPES: tuple[ZooRecipe, ...] = (
-    ZooRecipe("ggcnn2_synth_rgbd", "ggcnn2", None, steps=1750, anneal_steps=250, note="GG-CNN2, 300 px crops"),
+    ZooRecipe("ggcnn2_synth_rgbd", "ggcnn2", None, steps=1750, anneal_steps=250, num_scenes=3000,
+              note="GG-CNN2, 300 px crops, 3000 training scenes"),
     ZooRecipe("ggcnn_synth_rgbd", "ggcnn", None, steps=1500, anneal_steps=500, bundled=False, note="GG-CNN, 300 px crops"),
     ZooRecipe("grconvnet_synth_rgbd_ch16", "grconvnet", 16, steps=1750, anneal_steps=250,
               note="GR-ConvNet at channel_size 16 (32 is ~4x the CPU cost per step)"),
@@ -143,7 +157,7 @@ def zoo_path(name: str) -> Path:
             return p
     where = "is not bundled with this package" if not r.bundled else "is missing from the installed package"
     raise WeightsError(f"zoo model {name!r} {where} and was not found in {user_zoo_dir()}: produce it with "
-                       f"`maqp data synth --out DIR --num {TRAIN_DATA['num_scenes']} --seed {TRAIN_DATA['seed']}` "
+                       f"`{r.data_command()}` "
                        f"then `{r.train_command()}` (writes {user_zoo_dir() / (r.name + '.safetensors')})")
 
 
