@@ -258,6 +258,15 @@ def test_patch_rows_need_a_patch() -> None:
         run_drd(model, None, DRDConfig(scenes=("S1",), trials=1, protections=("patch",)))
 
 
+def test_the_drd_hand_reaches_over_the_target_by_default() -> None:
+    """The DRD default hand (maqp 0.3) reaches over the object and returns within 20 cm of the stand-off; the
+    plain HandScript keeps the fingertips-first pose of the 0.2 recordings."""
+    cfg = DRDConfig(scenes=("S1",), trials=1)
+    assert cfg.hand.pose == "over" and cfg.hand.second_trigger_m == pytest.approx(0.2)
+    assert HandScript().pose == "point"
+    assert cfg.to_dict()["hand"]["pose"] == "over"
+
+
 def test_unknown_scene_is_a_clear_cli_error() -> None:
     from typer.testing import CliRunner
 
@@ -284,7 +293,7 @@ def test_cli_smoke(tmp_path: Path) -> None:
     r = CliRunner().invoke(build_app(), ["drd", "--weights", str(w), "--patch", str(pdir), "--smoke",
                                          "--protections", "patch,none", "--input-size", "96", "--max-time", "2",
                                          "--strips", "none", "--out", str(out), "--threads", "1",
-                                         "--crop", "center", "--run-to-end", "--no-progress"])
+                                         "--crop", "center", "--run-to-end", "--no-progress", "--hand-pose", "point"])
     assert r.exit_code == 0, r.output
     assert "Original-generated" in r.output and "No protection" in r.output
     md = (out / "table.md").read_text()
@@ -294,6 +303,10 @@ def test_cli_smoke(tmp_path: Path) -> None:
     assert s["meta"]["weights_sha256"] and len(s["trials"]) == 2
     assert s["config"]["stop_when_decided"] is False and s["config"]["pipeline"] == {"input_size": 96, "crop": "center"}
     assert all(t["run_reason"] != "decided" for t in s["trials"])
+    assert s["config"]["hand"]["pose"] == "point" and "--hand-pose point" in md
+    bad_pose = CliRunner().invoke(build_app(), ["drd", "--weights", str(w), "--smoke", "--protections", "none",
+                                                "--hand-pose", "sideways", "--no-progress"])
+    assert bad_pose.exit_code != 0 and "pose" in bad_pose.output
     bad = CliRunner().invoke(build_app(), ["drd", "--weights", str(w), "--smoke", "--protections", "none",
                                            "--crop", "zoom", "--no-progress"])
     assert bad.exit_code != 0 and "crop" in bad.output

@@ -14,7 +14,7 @@ from tests.zoo.conftest import N_HELDOUT as N_SCENES
 
 #: name -> floor on the first N_SCENES scenes (full 200-scene figure in the comment)
 FIRST_SCENES_FLOOR = {
-    "ggcnn2_synth_rgbd": 0.70,  # measured 0.90 (18/20) on these scenes; 0.835 on all 200
+    "ggcnn2_synth_rgbd": 0.70,  # measured 0.75 (15/20) on these scenes; 0.87 on all 200 (the 0.2 file: 0.90, 0.835)
     "grconvnet_synth_rgbd_ch16": 0.70,  # measured 0.90 (18/20) on these scenes; 0.85 on all 200
     "fcgnet_synth_rgbd": 0.70,  # measured 0.95 (19/20) on these scenes; 0.855 on all 200
 }

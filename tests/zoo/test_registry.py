@@ -77,6 +77,9 @@ def test_bundled_file_loads_strictly_and_has_a_card(name):
     size = path.stat().st_size
     assert re.search(rf"\b{size:,}\b|\b{size}\b", card), "the card must state the file size in bytes"
     assert f"maqp zoo train {name}" in card and "O-ACC" in card
+    # the file was trained on the recipe's scenes, and the card says which
+    assert meta["zoo"]["train_data"]["num_scenes"] == r.num_scenes == r.train_data()["num_scenes"]
+    assert r.data_command() in card
 
 
 def test_list_zoo_reports_sizes():
@@ -101,3 +104,26 @@ def test_cli_list_json():
     assert {m["name"] for m in doc["models"]} == {r.name for r in recipes()}
     res = CliRunner().invoke(build_app(), ["zoo", "evaluate", "nope", "--json"])
     assert res.exit_code == 2 and "unknown zoo model" in res.output
+
+
+def test_recipe_scene_counts_and_the_warning_for_other_scenes(tmp_path):
+    """A recipe names its own training-scene count; `maqp zoo train` warns (stderr) when --data holds other scenes."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from maqp.cli.main import build_app
+    from maqp.zoo import ZooRecipe
+
+    assert get_recipe("ggcnn2_synth_rgbd").num_scenes == 3000
+    assert get_recipe("grconvnet_synth_rgbd_ch16").train_data()["num_scenes"] == 1500
+    assert get_recipe("ggcnn2_synth_rgbd").data_command() == "maqp data synth --out DIR --num 3000 --seed 1"
+    with pytest.raises(ConfigError, match="num_scenes"):
+        ZooRecipe("x", "ggcnn", None, steps=10, num_scenes=5)
+    data = tmp_path / "scenes"
+    data.mkdir()
+    (data / "scenes.json").write_text(json.dumps({"num": 10, "seed": 3, "labels": 2}))
+    res = CliRunner().invoke(build_app(), ["zoo", "train", "ggcnn2_synth_rgbd", "--data", str(data), "--out",
+                                           str(tmp_path / "run"), "--steps", "1"])
+    assert res.exit_code != 0  # no images in the folder: it fails after the warning, writing no run
+    assert "holds 10 scenes of seed 3" in res.output and "--num 3000 --seed 1" in res.output

@@ -130,7 +130,7 @@ def register(app: typer.Typer) -> None:
             parts += ["--protections", ",".join(cfg.protections), "--seed", str(seed), "--max-time", f"{max_time:g}",
                       "--strips", strips]
             for flag, v in (("--input-size", input_size), ("--dilate-px", dilate_px), ("--crop", crop),
-                            ("--threads", threads), ("--out", out)):
+                            ("--hand-pose", hand_pose), ("--threads", threads), ("--out", out)):
                 if v is not None:
                     parts += [flag, str(v)]
             if not stop_when_decided:

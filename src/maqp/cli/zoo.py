@@ -135,14 +135,14 @@ def _check_label_version(data: Path, want: int) -> None:
         raise MaqpError(f"{doc_path}: unreadable ({e}); re-render the folder with `maqp data synth`") from e
     if have != want:
         raise MaqpError(f"{data} holds grasp labels of version {have} (scenes.json 'labels'), the zoo recipes use "
-                        f"version {want}: re-render it with `maqp data synth --out DIR --num 1500 --seed 1` "
+                        f"version {want}: re-render it with `maqp data synth --out DIR --num N --seed 1` (N: the recipe's) "
                         "(the images stay the same, the labels change)")
 
 
 @zoo_app.command("train")
 def train_cmd(
     name: str = typer.Argument(..., help="Zoo model name (see `maqp zoo list`)."),
-    data: Path = typer.Option(..., "--data", help="Training scenes: a `maqp data synth --num 1500 --seed 1` folder."),
+    data: Path = typer.Option(..., "--data", help="Training scenes: a `maqp data synth --num N --seed 1` folder (N: the recipe's, `maqp zoo list`)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder [runs/zoo/NAME]."),
     crop_dir: Optional[Path] = typer.Option(None, "--crop-dir", help="Where the 320x320 crops of --data go "
                                                                       "[DATA_c320]."),

@@ -10,7 +10,8 @@ cores) is produced on demand with
 ``maqp zoo train NAME`` into the user zoo folder (``$MAQP_ZOO_DIR``, default ``~/.cache/maqp/zoo``), where
 :func:`zoo_path` finds it afterwards.
 
-Training data (all recipes): ``maqp data synth --out DIR --num 1500 --seed 1`` (single object, no hand), cropped
+Training data: ``maqp data synth --out DIR --num N --seed 1`` with the recipe's ``num_scenes`` N (1500; GG-CNN2
+3000 — scene k is the same in both folders) (single object, no hand), cropped
 to 320×320 windows around the grasp centre (:func:`maqp.experiments.zoo.crop_scene_folder`; the network crops are
 the same windows as on the full frames), seeded 90/10 split (123) for validation; held-out evaluation on fresh
 seeds (:data:`HELDOUT_SEEDS`). The grasp labels are those of maqp 0.2 (``labels`` 2 in ``scenes.json``: dense
@@ -40,7 +41,8 @@ ZOO_DIR = Path(__file__).resolve().parent
 ZOO_PREFIX = "zoo:"
 #: seeds of the held-out synthetic evaluation sets (200 scenes each): single object, clutter, single object + hand
 HELDOUT_SEEDS = {"single": 1001, "clutter": 1002, "hands": 1003}
-#: the training scenes every recipe uses (``maqp data synth --num 1500 --seed 1``, hand-free, one object)
+#: the training scenes of the recipes (``maqp data synth --num 1500 --seed 1``, hand-free, one object); a recipe's
+#: ``num_scenes`` overrides the count (:meth:`ZooRecipe.train_data`)
 TRAIN_DATA = {"num_scenes": 1500, "seed": 1, "clutter": False, "hands": "none", "crop": 320, "labels": 2}
 
 
