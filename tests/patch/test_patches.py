@@ -90,5 +90,16 @@ def test_patch_for_another_network_or_size() -> None:
         check_patch_for_network(p, 8, 4, arch="ggcnn2tc", weights_sha256="cd" * 32)
     check_patch_for_network(p, 8, 4, arch="grconvnet", allow_other_network=True)
     check_patch_for_network(p, 8, 4, arch="ggcnn2tc", weights_sha256="ab" * 32)
+    # a re-exported file of the same weights (e.g. the float16 zoo export of the run the patch was trained on):
+    # another file SHA-256, linked by its provenance's trained_sha256 or by the tensor digest
+    exported = {"weights_sha256": "cd" * 32, "trained_sha256": "ab" * 32, "weights_tensor_sha256": "ee" * 32}
+    check_patch_for_network(p, 8, 4, arch="ggcnn2tc", weights_sha256="cd" * 32, weights_identity=exported)
+    pt = PatchPair(p.rgb, p.depth, meta={"network": {"arch": "ggcnn2tc", "weights_sha256": "11" * 32,
+                                                     "weights_tensor_sha256": "ee" * 32}})
+    check_patch_for_network(pt, 8, 4, arch="ggcnn2tc", weights_sha256="cd" * 32, weights_identity=exported)
+    with pytest.raises(ConfigError, match="other weights"):
+        check_patch_for_network(p, 8, 4, arch="ggcnn2tc", weights_sha256="cd" * 32,
+                                weights_identity={"weights_sha256": "cd" * 32, "trained_sha256": "99" * 32,
+                                                  "weights_tensor_sha256": "ff" * 32})
     with pytest.raises(ConfigError, match="RGB"):
         check_patch_for_network(p, 8, 1)  # an rgbd patch on a depth-only network

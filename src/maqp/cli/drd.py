@@ -86,9 +86,13 @@ def register(app: typer.Typer) -> None:
             pp = None
             if patch is not None:
                 pp = load_patch(patch)
+                from maqp.experiments.demo import weights_identity
+
+                ident = weights_identity(wpath, model) if wpath.is_file() else None
                 check_patch_for_network(pp, size, model.config.in_channels, arch=model.config.name,
                                         weights_sha256=None if allow_other_network else w_sha,
-                                        allow_other_network=allow_other_network, source=str(patch))
+                                        allow_other_network=allow_other_network, source=str(patch),
+                                        weights_identity=ident)
             pipeline: dict = {}
             if input_size is not None:
                 pipeline["input_size"] = int(input_size)

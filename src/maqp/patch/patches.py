@@ -338,11 +338,15 @@ def check_patch_for_network(
     weights_sha256: str | None = None,
     allow_other_network: bool = False,
     source: str = "patch",
+    weights_identity: dict | None = None,
 ) -> None:
     """Raise :class:`ConfigError` if ``patch`` does not fit the network (input size, channels, identity).
 
     The size must equal the network input size. With a sidecar, ``arch`` and the weights' sha256 must match those
-    the patch was trained on, unless ``allow_other_network`` (transfer experiments).
+    the patch was trained on, unless ``allow_other_network`` (transfer experiments). ``weights_identity``
+    (:func:`maqp.experiments.demo.weights_identity`: the file's ``weights_sha256``, the ``trained_sha256`` it was
+    exported from, the ``weights_tensor_sha256`` of its tensors) also accepts a re-exported file of the same weights
+    — e.g. a float16 zoo export of the run the patch was trained on — where the file SHA-256 alone differs.
     """
     if patch.size != input_size:
         raise ConfigError(
@@ -358,7 +362,18 @@ def check_patch_for_network(
             f"{source}: the patch was trained on arch {net.get('arch')!r}, not {arch!r} "
             "(pass allow_other_network / --allow-other-network to evaluate a transfer)"
         )
-    if weights_sha256 is not None and net.get("weights_sha256") not in (None, weights_sha256):
+    if weights_identity is not None:
+        files = {weights_identity.get("weights_sha256"), weights_identity.get("trained_sha256"), weights_sha256} - {None}
+        rec_file, rec_tensor = net.get("weights_sha256"), net.get("weights_tensor_sha256")
+        ok = (rec_file is None and rec_tensor is None) or (rec_file is not None and rec_file in files) or (
+            rec_tensor is not None and rec_tensor == weights_identity.get("weights_tensor_sha256"))
+        if not ok:
+            raise ConfigError(
+                f"{source}: the patch was trained on other weights (sha256 {str(rec_file)[:12]}…, these are "
+                f"{str(weights_identity.get('weights_sha256'))[:12]}…, exported from "
+                f"{str(weights_identity.get('trained_sha256'))[:12]}…); pass allow_other_network / "
+                "--allow-other-network to evaluate a transfer")
+    elif weights_sha256 is not None and net.get("weights_sha256") not in (None, weights_sha256):
         raise ConfigError(
             f"{source}: the patch was trained on other weights (sha256 {str(net.get('weights_sha256'))[:12]}…, "
             f"these are {weights_sha256[:12]}…); pass allow_other_network / --allow-other-network to evaluate a transfer"
