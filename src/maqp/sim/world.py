@@ -137,6 +137,20 @@ class HandPlan:
 # ---------------------------------------------------------------------------------------------------- MJCF
 
 
+def _bisect_to_gap(dist: Callable[[float], float], lo: float, hi: float, gap: float) -> float | None:
+    """The smallest parameter in [lo, hi] (to 30 halvings) at which ``dist`` (increasing) reaches ``gap``, where
+    ``dist(lo) < gap``; None when even ``dist(hi)`` stays below it."""
+    if dist(hi) < gap:
+        return None
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if dist(mid) < gap:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
 def _f(v: Any) -> str:
     return " ".join(f"{float(x):.6g}" for x in np.asarray(v, np.float64).reshape(-1))
 
@@ -683,11 +697,11 @@ class DRDWorld:
                        first: bool) -> HandPlan | None:
         """One candidate of :meth:`plan_hand`: direction ``th``, wrist height ``h``; None when unusable (with
         ``strict``, a user-forced trajectory raises ConfigError instead)."""
+        if script.pose == "over":
+            return self._try_hand_over(target, th, c, h, tgt_geoms, others, table, script)
         u = np.array([math.cos(th), math.sin(th), 0.0])
         quat = _yaw_quat(th)
         off = np.array([0.0, 0.0, h])
-        if script.pose == "over":
-            return self._try_hand_over(target, th, c, h, tgt_geoms, others, table, script)
 
         def dist_at(s: float) -> float:
             return self._hand_distances(self._pose_hand_scratch(c - u * s + off, quat), tgt_geoms)
@@ -698,14 +712,9 @@ class DRDWorld:
                 raise ConfigError(f"HandScript.height_m={script.height_m}: at this height the hand passes over "
                                   f"object {target} instead of stopping next to it (lower it, or use None)")
             return None  # too high: it would hover over the object, not next to it
-        if dist_at(hi_s) < script.gap_m:
+        hi_s = _bisect_to_gap(dist_at, lo_s, hi_s, script.gap_m)
+        if hi_s is None:
             return None
-        for _ in range(30):
-            mid = 0.5 * (lo_s + hi_s)
-            if dist_at(mid) < script.gap_m:
-                lo_s = mid
-            else:
-                hi_s = mid
         hover = c - u * hi_s + off
         gap = dist_at(hi_s)
         start = hover - u * script.retreat_m + np.array([0.0, 0.0, script.rise_m])
@@ -732,28 +741,24 @@ class DRDWorld:
         quat = _yaw_quat(th)
         base = c - u * self.hand_spec.reach_x()
 
-        def dist_at(z: float, p: np.ndarray | None = None) -> float:
-            return self._hand_distances(self._pose_hand_scratch(base + np.array([0.0, 0.0, z]) if p is None else p,
-                                                                quat), tgt_geoms)
+        def dist_from(p: np.ndarray) -> float:
+            return self._hand_distances(self._pose_hand_scratch(p, quat), tgt_geoms)
 
-        lo_z, hi_z = h, h + 0.5
-        if dist_at(lo_z) >= script.gap_m:
+        def dist_at(z: float) -> float:
+            return dist_from(base + np.array([0.0, 0.0, z]))
+
+        if dist_at(h) >= script.gap_m:
             return None  # the object is too low to reach over at the table clearance: the 'point' pose fits it
-        if dist_at(hi_z) < script.gap_m:
+        hi_z = _bisect_to_gap(dist_at, h, h + 0.5, script.gap_m)
+        if hi_z is None:
             return None
-        for _ in range(30):
-            mid = 0.5 * (lo_z + hi_z)
-            if dist_at(mid) < script.gap_m:
-                lo_z = mid
-            else:
-                hi_z = mid
         hover = base + np.array([0.0, 0.0, hi_z])
         gap = dist_at(hi_z)
         start = hover - u * script.retreat_m + np.array([0.0, 0.0, script.rise_m])
         for tau in np.linspace(0.0, 1.0, 24)[:-1]:
             p = start + (hover - start) * tau
             sd = self._pose_hand_scratch(p, quat)
-            if self._hand_distances(sd, table, 0.05) < 0.003 or dist_at(0.0, p) < 0.5 * script.gap_m:
+            if self._hand_distances(sd, table, 0.05) < 0.003 or dist_from(p) < 0.5 * script.gap_m:
                 return None
             if others.size and self._hand_distances(sd, others, 0.05) < 0.01:
                 return None
