@@ -134,6 +134,9 @@ def register(app: typer.Typer) -> None:
                                                    help="Network width [the architecture's default]."),
         input_size: Optional[int] = typer.Option(None, "--input-size", min=2,
                                                  help="Crop side S [the architecture's default]."),
+        input_scale: Optional[float] = typer.Option(None, "--input-scale",
+                                                    help="Resolution the layers run at, as a fraction of the crop "
+                                                         "(e.g. 0.48: GG-CNN on 144 px of a 300-px crop) [1]."),
         width_scale: Optional[float] = typer.Option(None, "--width-scale",
                                                     help="Width-target normaliser [model's, or S/2]."),
         dropout: Optional[bool] = typer.Option(None, "--dropout/--no-dropout",
@@ -166,8 +169,8 @@ def register(app: typer.Typer) -> None:
             summary = run_train(
                 out=out, arch=arch, dataset=dataset, root=root, epochs=epochs, steps_per_epoch=steps_per_epoch,
                 batch_size=batch_size, lr=lr, loss=loss, seed=seed, in_channels=in_channels,
-                channel_size=channel_size, input_size=input_size, width_scale=width_scale, dropout=dropout,
-                prob=prob, augment=augment, val_every=val_every, val_batch_size=val_batch_size,
+                channel_size=channel_size, input_size=input_size, input_scale=input_scale, width_scale=width_scale,
+                dropout=dropout, prob=prob, augment=augment, val_every=val_every, val_batch_size=val_batch_size,
                 width_decode=width_decode, split_seed=split_seed, num_workers=num_workers, device=device,
                 init_from=init_from, resume=resume or None, overwrite=overwrite or None,
                 checkpoint_every_steps=checkpoint_every, num_scenes=num_scenes, data_opt=data_opt,

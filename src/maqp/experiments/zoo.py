@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -387,6 +388,7 @@ def zoo_train_config(name: str, data_root: str | os.PathLike[str], out: str | os
     if total % spe:
         raise ConfigError(f"--steps {total} must be a multiple of the recipe's {spe} steps per epoch")
     return TrainConfig(arch=r.arch, dataset="cornell", out=str(out), root=str(data_root), channel_size=r.channel_size,
+                       input_scale=None if r.input_scale == 1.0 else r.input_scale,
                        lr=r.anneal_lr if anneal else r.lr, batch_size=r.batch_size, epochs=total // spe,
                        steps_per_epoch=spe, loss=r.loss, seed=r.seed + (1 if anneal else 0), augment=True,
                        width_decode="consistent", resume=resume, overwrite=overwrite,
@@ -496,6 +498,23 @@ def _human(n: int) -> str:
     return f"{n / 1e6:.2f} MB" if n >= 1e6 else f"{n / 1e3:.1f} kB"
 
 
+def _scale_note(meta: dict[str, Any]) -> str:
+    """The card's words for a sidecar ``input_scale`` ≠ 1 (empty at 1)."""
+    sc = float(meta.get("input_scale") or 1.0)
+    if sc == 1.0:
+        return ""
+    from maqp.models import get_model_config
+
+    try:
+        mc = dataclasses.replace(get_model_config(str(meta.get("arch"))), input_scale=sc)
+        side = int(meta.get("input_size") or mc.input_size)
+        inner = mc.net_side(side)
+    except Exception:  # noqa: BLE001 - a card must still render for an odd sidecar
+        return f", layers at input_scale {sc:g}"
+    return (f", layers at input_scale {sc:g}: the crop is resized to {inner}×{inner} (bilinear, antialiased) "
+            f"and the four maps back to {side}×{side}")
+
+
 def model_card(name: str, weights: str | os.PathLike[str]) -> str:
     """The Markdown model card of zoo model ``name`` from its weight file and sidecar (``zoo`` block)."""
     from maqp.weights import count_parameters, load_weights, sha256_file
@@ -527,7 +546,8 @@ def model_card(name: str, weights: str | os.PathLike[str]) -> str:
         "",
         "| | |",
         "|---|---|",
-        f"| architecture | `{r.arch}` (channel_size {cs}), 4-channel input (depth + RGB), {s}×{s} crop |",
+        f"| architecture | `{r.arch}` (channel_size {cs}), 4-channel input (depth + RGB), {s}×{s} crop"
+        + _scale_note(meta) + " |",
         f"| parameters | {n_params:,} |",
         f"| file | `maqp/zoo/{name}.safetensors`: **{size:,} bytes** ({_human(size)}), {dtype} storage"
         + (" (loaded as float32)" if dtype == "float16" else "") + f"; sidecar `{name}.json` |",

@@ -13,7 +13,8 @@ from torch import nn
 
 from maqp.errors import ConfigError
 
-__all__ = ["ModelConfig", "GraspModel", "default_preprocessing", "size_rule_from", "OUTPUT_NAMES"]
+__all__ = ["ModelConfig", "GraspModel", "default_preprocessing", "size_rule_from", "validate_input_scale",
+           "OUTPUT_NAMES"]
 
 OUTPUT_NAMES: tuple[str, str, str, str] = ("pos", "cos", "sin", "width")
 
@@ -45,6 +46,11 @@ class ModelConfig:
         in_channels: input channels (4 = depth + RGB, 1 = depth, 3 = RGB).
         channel_size: the ``channel_size`` constructor argument (fcgnet / seresunet: 32 only).
         dropout, prob: the head-dropout flag and probability (used by grconvnet, fcgnet, seresunet only).
+        input_scale: the resolution the network runs at, as a fraction of its input's: ``forward`` resizes an
+            N×C×H×W input to :meth:`net_side` (H)×(W) (bilinear, antialiased), runs the layers there and resizes
+            the four outputs back to H×W (bilinear). 1.0 (every architecture's default and every public
+            checkpoint) runs the layers on the input itself. A smaller value widens the receptive field in input
+            pixels: the zoo GG-CNN uses 0.48 (300 → 144), so its 45-px field spans 94 px of the crop.
         size_rule: ``size_rule(side) -> None`` when the network maps a side×side input to side×side outputs, else
             an error message (applied to height and width separately).
         preprocessing: input normalisation, see ``default_preprocessing``.
@@ -59,6 +65,7 @@ class ModelConfig:
     channel_size: int = 32
     dropout: bool = False
     prob: float = 0.0
+    input_scale: float = 1.0
     size_rule: Callable[[int], str | None] | None = field(default=None, compare=False, repr=False)
     preprocessing: dict[str, Any] = field(default_factory=default_preprocessing, compare=False)
     description: str = ""
@@ -68,7 +75,26 @@ class ModelConfig:
         """None when ``side`` is a valid input side, else the reason it is not."""
         if side < 1:
             return f"side {side} is not positive"
+        if self.input_scale != 1.0:
+            if self.net_side(side) > 0:
+                return None
+            return (f"no side near {side} × input_scale {self.input_scale:g} = {side * self.input_scale:.1f} "
+                    f"suits the network")
         return None if self.size_rule is None else self.size_rule(side)
+
+    def net_side(self, side: int) -> int:
+        """The side the layers run at for an input side ``side``: ``side`` itself at ``input_scale`` 1, else the
+        valid side nearest to ``side × input_scale`` (the larger one on a tie); 0 when there is none."""
+        if self.input_scale == 1.0:
+            return side if self.size_rule is None or self.size_rule(side) is None else 0
+        target = max(1, round(side * self.input_scale))
+        if self.size_rule is None:
+            return target
+        for d in range(0, max(target, 64)):
+            for cand in (target + d, target - d):
+                if cand >= 1 and self.size_rule(cand) is None:
+                    return cand
+        return 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly view (for weight sidecars); ``size_rule`` is left out."""
@@ -144,9 +170,12 @@ class GraspModel(nn.Module):
                 raise ConfigError(f"{name}: input {axis} {side} is unusable: {err}")
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x N×C×H×W → (pos, cos, sin, width), each N×1×H×W raw linear outputs."""
+        """x N×C×H×W → (pos, cos, sin, width), each N×1×H×W raw linear outputs (at ``config.input_scale`` ≠ 1 the
+        layers run on a resized copy and the outputs are resized back, differentiably)."""
         self.check_input(x)
-        return self._forward(x)
+        if self.config.input_scale == 1.0:
+            return self._forward(x)
+        return _run_rescaled(self._forward, x, self.config)
 
     def predict(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """Same as ``forward`` as a dict ``{'pos','cos','sin','width'}`` (no grad mode change: callers decide)."""
@@ -166,6 +195,29 @@ class GraspModel(nn.Module):
         self.dropout_cos = nn.Dropout(p=prob)
         self.dropout_sin = nn.Dropout(p=prob)
         self.dropout_wid = nn.Dropout(p=prob)
+
+
+def _run_rescaled(
+    fn: Callable[[torch.Tensor], tuple[torch.Tensor, ...]], x: torch.Tensor, cfg: ModelConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``fn`` on x resized to ``cfg.net_side`` (bilinear, antialiased when shrinking), outputs resized back to x's
+    H×W (bilinear). Both resizes map the full extent onto the full extent (align_corners False)."""
+    import torch.nn.functional as F
+
+    h, w = int(x.shape[-2]), int(x.shape[-1])
+    size = (cfg.net_side(h), cfg.net_side(w))
+    y = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=size[0] < h or size[1] < w)
+    outs = fn(y)
+    return tuple(F.interpolate(o, size=(h, w), mode="bilinear", align_corners=False) for o in outs)  # type: ignore
+
+
+def validate_input_scale(name: str, input_scale: Any) -> float:
+    """``input_scale`` as a float in (0, 4]; ConfigError naming the model otherwise."""
+    if isinstance(input_scale, bool) or not isinstance(input_scale, (int, float)) or not (
+        0.0 < float(input_scale) <= 4.0
+    ):
+        raise ConfigError(f"{name}: input_scale must be a number in (0, 4], got {input_scale!r}")
+    return float(input_scale)
 
 
 def _validate_args(name: str, in_channels: Any, channel_size: Any, prob: Any, cls: type[GraspModel]) -> None:

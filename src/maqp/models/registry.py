@@ -17,7 +17,7 @@ from typing import Any
 import torch
 
 from maqp.errors import ConfigError, WeightsError
-from maqp.models.base import GraspModel, ModelConfig, default_preprocessing
+from maqp.models.base import GraspModel, ModelConfig, default_preprocessing, validate_input_scale
 
 __all__ = [
     "register_model",
@@ -78,16 +78,25 @@ def create_model(
     dropout: bool = False,
     prob: float = 0.0,
     pretrained: str | os.PathLike[str] | None = None,
+    input_scale: float = 1.0,
 ) -> GraspModel:
     """Build model ``name`` (Xavier-initialised); with ``pretrained=PATH`` load that safetensors file strictly.
 
-    ``channel_size=None`` takes the model's default (32). Errors: ConfigError for a bad name or argument,
+    ``channel_size=None`` takes the model's default (32). ``input_scale`` (default 1: the layers run on the input
+    itself) is the resolution the layers run at as a fraction of the input's (:class:`ModelConfig`); it changes
+    no weight. Errors: ConfigError for a bad name or argument,
     WeightsError when the file is missing, unreadable or does not fit (the message lists every bad key).
     The model is returned in training mode, as ``nn.Module`` does; call ``.eval()`` for inference.
     """
     cls = get_model_class(name)
     cs = cls.default_config.channel_size if channel_size is None else channel_size
+    scale = validate_input_scale(name, input_scale)
     model = cls(in_channels=in_channels, channel_size=cs, dropout=dropout, prob=prob)
+    if scale != 1.0:
+        model.config = dataclasses.replace(model.config, input_scale=scale)
+        if model.config.net_side(model.config.input_size) <= 0:
+            raise ConfigError(f"{name}: input_scale {scale:g} leaves no usable side for its {model.config.input_size}-px "
+                              "input")
     if pretrained is not None:
         state_dict = _read_safetensors(pretrained)
         load_state_dict_checked(model, state_dict, source=str(pretrained))

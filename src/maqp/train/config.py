@@ -60,6 +60,8 @@ class TrainConfig:
         channel_size: network width; None → the architecture's default.
         dropout, prob: head dropout (paper: on, p = 0.1); only passed to the nets that honour it.
         input_size: crop side S; None → the model's default (300 GG-CNN family, 224 otherwise).
+        input_scale: resolution the network's layers run at, as a fraction of the crop's (``ModelConfig``); None →
+            1 (the layers see the crop itself). Recorded in the sidecar, so ``load_model`` rebuilds it.
         width_scale: width-target normaliser in pixels; None → the model's ``width_scale_train`` at its default
             input size, S/2 at any other size (150 = 300/2 for the GG-CNN family, 112 = 224/2 otherwise).
         lr, batch_size, epochs, steps_per_epoch: Adam learning rate, per-process batch, epochs, optimiser steps
@@ -96,6 +98,7 @@ class TrainConfig:
     dropout: bool = True
     prob: float = 0.1
     input_size: int | None = None
+    input_scale: float | None = None
     width_scale: float | None = None
     lr: float = 1e-3
     batch_size: int = 8
@@ -150,6 +153,10 @@ class TrainConfig:
         _pos_float(self, "lr")
         if self.width_scale is not None:
             _pos_float(self, "width_scale")
+        if self.input_scale is not None:
+            from maqp.models.base import validate_input_scale
+
+            validate_input_scale("TrainConfig.input_scale (--input-scale)", self.input_scale)
         if isinstance(self.prob, bool) or not isinstance(self.prob, (int, float)) or not 0.0 <= self.prob < 1.0:
             raise ConfigError(f"TrainConfig.prob: must be a dropout probability in [0, 1), got {self.prob!r}")
         if not isinstance(self.train_fraction, (int, float)) or not 0.0 < float(self.train_fraction) < 1.0:
@@ -196,6 +203,8 @@ class TrainConfig:
         c.train_fraction = float(c.train_fraction)
         if c.width_scale is not None:
             c.width_scale = float(c.width_scale)
+        if c.input_scale is not None:
+            c.input_scale = float(c.input_scale)
         return c
 
     # ------------------------------------------------------------------------------------------ serialisation

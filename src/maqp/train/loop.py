@@ -72,7 +72,7 @@ class TrainComponents:
         evaluate: ``evaluate(model, val_set) -> O-ACC in [0, 1]`` (model in eval mode afterwards is fine).
         collate: batches a list of sample dicts.
         model_meta: weight-sidecar fields (arch, in_channels, channel_size, input_size, preprocessing,
-            width_scale_train, dropout, prob).
+            width_scale_train, input_scale, dropout, prob).
         data_info: dataset facts for the log and the sidecar provenance.
     """
 
@@ -135,6 +135,8 @@ def build_components(cfg: TrainConfig) -> TrainComponents:
     mcls = get_model_class(cfg.arch)
     mcfg = get_model_config(cfg.arch)
     s = int(cfg.input_size or mcfg.input_size)
+    scale = 1.0 if cfg.input_scale is None else float(cfg.input_scale)
+    mcfg = dataclasses.replace(mcfg, input_scale=scale)
     err = mcfg.check_size(s)
     if err is not None:
         raise ConfigError(f"--input-size {s}: {cfg.arch} cannot take it: {err}")
@@ -168,7 +170,8 @@ def build_components(cfg: TrainConfig) -> TrainComponents:
     def build_model() -> nn.Module:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # we only pass dropout to nets that honour it
-            m = create_model(cfg.arch, in_channels=cfg.in_channels, channel_size=cs, dropout=use_dropout, prob=prob)
+            m = create_model(cfg.arch, in_channels=cfg.in_channels, channel_size=cs, dropout=use_dropout, prob=prob,
+                             input_scale=scale)
         # the instance records the crop side and width normaliser it is trained with (sidecar + 'consistent' decode)
         m.config = dataclasses.replace(m.config, input_size=s, width_scale_train=ws)
         return m
@@ -185,6 +188,7 @@ def build_components(cfg: TrainConfig) -> TrainComponents:
         "channel_size": cs,
         "input_size": s,
         "width_scale_train": ws,
+        "input_scale": scale,
         "dropout": use_dropout,
         "prob": prob,
     }

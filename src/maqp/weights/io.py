@@ -302,9 +302,10 @@ def load_model(path: str | os.PathLike[str], arch: str | None = None, **kw: Any)
         raise ConfigError(f"load_model: unknown argument(s) {', '.join(sorted(kw))}")
     model = create_model(name, **args)
     load_state_dict_checked(model, sd, source=str(p))
-    # A network trained at another input size (or width normalisation) records them in its sidecar: keep them, so
-    # datasets are cropped at the trained size and the "consistent" width decode inverts the real normalisation.
-    overrides = {k: meta[k] for k in ("input_size", "width_scale_train")
+    # A network trained at another input size (or width normalisation, or input_scale) records them in its sidecar:
+    # keep them, so datasets are cropped at the trained size, the "consistent" width decode inverts the real
+    # normalisation and the layers run at the resolution they were trained at.
+    overrides = {k: meta[k] for k in ("input_size", "width_scale_train", "input_scale")
                  if meta.get(k) is not None and name == meta.get("arch") and getattr(model.config, k) != meta[k]}
     if overrides:
         import dataclasses
@@ -316,5 +317,16 @@ def load_model(path: str | os.PathLike[str], arch: str | None = None, **kw: Any)
                 raise WeightsError(f"{p}: sidecar input_size {overrides['input_size']} is invalid: {problem}")
         if "width_scale_train" in overrides:
             overrides["width_scale_train"] = float(overrides["width_scale_train"])
+        if "input_scale" in overrides:
+            from maqp.models.base import validate_input_scale
+
+            try:
+                overrides["input_scale"] = validate_input_scale(name, overrides["input_scale"])
+            except ConfigError as e:
+                raise WeightsError(f"{p}: sidecar {e}") from None
         model.config = dataclasses.replace(model.config, **overrides)
+        if "input_size" in overrides or "input_scale" in overrides:
+            problem = model.config.check_size(model.config.input_size)
+            if problem:
+                raise WeightsError(f"{p}: sidecar input_size / input_scale unusable: {problem}")
     return model.eval()

@@ -61,6 +61,8 @@ class ZooRecipe:
             steps; the bundled weights are the best validation O-ACC over both stages. 0 disables it.
         amp: mixed-precision compute of the training forward pass (``'bf16'`` autocast: float32 weights, about
             2.5× faster on CPUs with AMX; ``'none'``: plain float32). The saved weights are float32 either way.
+        input_scale: resolution the network's layers run at, as a fraction of the crop's
+            (:class:`maqp.models.ModelConfig`; 1 = the crop itself).
         num_scenes: training scenes, ``maqp data synth --num num_scenes --seed 1`` (scene k is the same in every
             such folder: a larger one extends a smaller one).
         bundled: whether the weight file ships with the package (else it is produced on demand).
@@ -82,6 +84,7 @@ class ZooRecipe:
     loss: str = "smooth_l1"
     amp: str = "bf16"
     num_scenes: int = 1500
+    input_scale: float = 1.0
     bundled: bool = True
     fp16: bool = False
     note: str = ""
