@@ -132,3 +132,26 @@ def test_loss_means_give_the_same_sign_step_and_shapes_are_derived() -> None:
         assert g1.shape == x.shape
     with pytest.raises(ConfigError, match="mask"):
         pqgd(net, x, torch.ones(3, 2, s, s))
+
+
+def test_pqgd_through_a_network_run_at_a_reduced_input_scale() -> None:
+    """The resize in and out of an ``input_scale`` network is differentiable: PQGD still raises the masked quality
+    and changes only masked pixels (the zoo GG-CNN runs at 0.32)."""
+    from maqp.models import create_model
+
+    torch.manual_seed(0)
+    net = create_model("ggcnn", channel_size=8, input_scale=0.5).eval()
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(2, 4, 48, 48, generator=g) - 0.5
+    mask = torch.zeros(2, 1, 48, 48, dtype=torch.bool)
+    mask[:, :, 12:36, 12:36] = True
+
+    def masked_mean(z: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            q = minmax_normalise(net(z)[0], 1e-8)
+        return (q * mask).sum(dim=(1, 2, 3)) / mask.sum(dim=(1, 2, 3))
+
+    out = pqgd(net, x, mask, alpha=0.02, eps=0.02, iterations=3)
+    m4 = mask.expand_as(x)
+    assert torch.equal(out[~m4], x[~m4]) and float((out - x).abs()[m4].max()) > 0
+    assert bool((masked_mean(out) > masked_mean(x)).all())
