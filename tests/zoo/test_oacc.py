@@ -17,6 +17,7 @@ FIRST_SCENES_FLOOR = {
     "ggcnn2_synth_rgbd": 0.70,  # measured 0.75 (15/20) on these scenes; 0.87 on all 200 (the 0.2 file: 0.90, 0.835)
     "grconvnet_synth_rgbd_ch16": 0.70,  # measured 0.90 (18/20) on these scenes; 0.85 on all 200
     "fcgnet_synth_rgbd": 0.70,  # measured 0.95 (19/20) on these scenes; 0.855 on all 200
+    "ggcnn_synth_rgbd": 0.70,  # measured 0.85 (17/20) on these scenes; 0.865 on all 200
 }
 
 BUNDLED = [r.name for r in recipes() if r.bundled and (ZOO_DIR / f"{r.name}.safetensors").is_file()]

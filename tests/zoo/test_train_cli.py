@@ -49,6 +49,8 @@ def test_zoo_train_two_steps_and_install(heldout_folder, tmp_path, monkeypatch):
 
     m = load_model(installed)
     assert m.config.name == "ggcnn" and m.config.input_size == 300
+    # the recipe's width and layer resolution reach the sidecar and come back with the model
+    assert m.config.channel_size == 64 and m.config.input_scale == 0.32 and m.config.net_side(300) == 96
     # a bad step count is refused before anything runs
     res = CliRunner().invoke(build_app(), [
         "zoo", "train", "ggcnn_synth_rgbd", "--data", str(heldout_folder), "--crop-dir", str(tmp_path / "c"),

@@ -10,7 +10,7 @@ cores) is produced on demand with
 ``maqp zoo train NAME`` into the user zoo folder (``$MAQP_ZOO_DIR``, default ``~/.cache/maqp/zoo``), where
 :func:`zoo_path` finds it afterwards.
 
-Training data: ``maqp data synth --out DIR --num N --seed 1`` with the recipe's ``num_scenes`` N (1500; GG-CNN2
+Training data: ``maqp data synth --out DIR --num N --seed 1`` with the recipe's ``num_scenes`` N (1500; GG-CNN and GG-CNN2
 3000 — scene k is the same in both folders) (single object, no hand), cropped
 to 320×320 windows around the grasp centre (:func:`maqp.experiments.zoo.crop_scene_folder`; the network crops are
 the same windows as on the full frames), seeded 90/10 split (123) for validation; held-out evaluation on fresh
@@ -118,7 +118,9 @@ class ZooRecipe:
 _RECIPES: tuple[ZooRecipe, ...] = (
     ZooRecipe("ggcnn2_synth_rgbd", "ggcnn2", None, steps=1750, anneal_steps=250, num_scenes=3000,
               note="GG-CNN2, 300 px crops, 3000 training scenes"),
-    ZooRecipe("ggcnn_synth_rgbd", "ggcnn", None, steps=1500, anneal_steps=500, bundled=False, note="GG-CNN, 300 px crops"),
+    ZooRecipe("ggcnn_synth_rgbd", "ggcnn", 64, steps=1500, anneal_steps=250, num_scenes=3000, input_scale=0.32,
+              note="GG-CNN at channel_size 64 with its layers at input_scale 0.32 (the 300 px crop seen at 96 px), "
+                   "3000 training scenes"),
     ZooRecipe("grconvnet_synth_rgbd_ch16", "grconvnet", 16, steps=1750, anneal_steps=250,
               note="GR-ConvNet at channel_size 16 (32 is ~4x the CPU cost per step)"),
     ZooRecipe("fcgnet_synth_rgbd", "fcgnet", None, steps=1750, anneal_steps=250, fp16=True,
