@@ -217,3 +217,19 @@ def test_cli_safety_eval(tmp_path: Path) -> None:
     assert len(full["frames"]) == 1
     bad = runner.invoke(build_app(), ["safety-eval", "--weights", str(wpath), "--dataset", "cornell"])
     assert bad.exit_code == 2 and "error:" in bad.output
+
+
+def test_cli_safety_eval_takes_a_zoo_spec_and_its_float16_patch(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from maqp.cli.main import build_app
+    from maqp.zoo import ZOO_DIR
+
+    patch = ZOO_DIR / "patches" / "fcgnet_synth_rgbd.safetensors"
+    r = CliRunner().invoke(build_app(), [
+        "safety-eval", "--weights", "zoo:fcgnet_synth_rgbd", "--patch", str(patch), "--dataset", "synthetic",
+        "--num", "1", "--rows", "none,maqp_glmbs", "--no-hand-free", "--examples", "0", "--json", "--threads", "1",
+        "--out", str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert [row["name"] for row in summary["rows"]] == ["none", "maqp_glmbs"]

@@ -246,3 +246,23 @@ def test_run_stream_survives_a_failing_pipeline(tmp_path):
     assert calls == ["f0", "f1", "f2"] and len(lines) == 3
     assert all(line["status"] == "loop_error: ValueError: bad frame" for line in lines)
     assert summary["statuses"] == {"loop_error": 3} and summary["grasps"] == 0
+
+
+def test_zoo_spec_and_the_bundled_patch_of_a_float16_zoo_file(tmp_path):
+    """`--weights zoo:NAME` resolves to the bundled file, and the float16 export of FCG-Net is recognised as the
+    network its bundled patch was trained on (through the training run's SHA-256 in its sidecar)."""
+    from maqp.zoo import ZOO_DIR
+
+    patch = ZOO_DIR / "patches" / "fcgnet_synth_rgbd.safetensors"
+    out = tmp_path / "zoo"
+    r = invoke("--weights", "zoo:fcgnet_synth_rgbd", "--patch", str(patch), "--source", "synthetic:0",
+               "--source-opt", "num_frames=1", "--segmenter", "gt", "--protection", "maqp", "--out", str(out),
+               "--json")
+    assert r.exit_code == 0, r.output
+    assert [line["protection"] for line in read_lines(out)] == ["maqp"]
+    # another network's patch is still refused
+    other = ZOO_DIR / "patches" / "grconvnet_synth_rgbd_ch16.safetensors"
+    r = invoke("--weights", "zoo:fcgnet_synth_rgbd", "--patch", str(other), "--source", "synthetic:0",
+               "--source-opt", "num_frames=1", "--segmenter", "gt", "--protection", "maqp", "--out",
+               str(tmp_path / "other"))
+    assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output, r.output

@@ -296,7 +296,7 @@ def _json_default(o: Any) -> Any:
 def register(app: typer.Typer) -> None:
     @app.command("run")
     def run(
-        weights: Path = typer.Option(..., "--weights", "-w", help="Grasp-network weights (.safetensors)."),
+        weights: Path = typer.Option(..., "--weights", "-w", help="Grasp-network weights (.safetensors, or zoo:NAME)."),
         source: str = typer.Option(..., "--source", "-s",
                                    help="replay:DIR | realsense[:SERIAL] | realsense-bag:FILE | synthetic[:SEED]"),
         out: Path = typer.Option(..., "--out", "-o", help="Output folder (frames/, results.jsonl, video)."),
@@ -344,6 +344,9 @@ def register(app: typer.Typer) -> None:
 
             if threads > 0:
                 torch.set_num_threads(threads)
+            from maqp.zoo import resolve_zoo_spec
+
+            weights = resolve_zoo_spec(weights)  # 'zoo:NAME' → the bundled / on-demand file
             if not weights.is_file():
                 raise MaqpError(f"--weights: no such file {weights}")
             if protection in ("maqp", "patch") and patch is None:
@@ -353,9 +356,12 @@ def register(app: typer.Typer) -> None:
             pp = None
             if patch is not None and protection in ("maqp", "patch"):
                 pp = load_patch(patch)
+                from maqp.experiments.demo import weights_identity
+
                 check_patch_for_network(pp, int(model.config.input_size), int(model.config.in_channels),
                                         arch=model.config.name, weights_sha256=sha256_file(weights),
-                                        allow_other_network=allow_other_network, source=f"--patch {patch}")
+                                        allow_other_network=allow_other_network, source=f"--patch {patch}",
+                                        weights_identity=weights_identity(weights, model))
             elif patch is not None:
                 typer.echo(f"note: --patch is not used with --protection {protection}", err=True)
             seg, gt = (None, None) if segmenter.strip().lower() == "none" and protection == "none" else \

@@ -21,7 +21,7 @@ def _pair(text: str, name: str) -> tuple[float, float]:
 def register(app: typer.Typer) -> None:
     @app.command("safety-eval")
     def safety_eval(
-        weights: Path = typer.Option(..., "--weights", "-w", help="Network weights (.safetensors)."),
+        weights: Path = typer.Option(..., "--weights", "-w", help="Network weights (.safetensors, or zoo:NAME)."),
         arch: Optional[str] = typer.Option(None, "--arch", "-a", help="Architecture (default: from the weights)."),
         patch: Optional[Path] = typer.Option(None, "--patch", "-p",
                                              help="MAQP RGBD patch (folder with patch.safetensors, or the file)."),
@@ -75,9 +75,17 @@ def register(app: typer.Typer) -> None:
 
             if threads is not None:
                 torch.set_num_threads(int(threads))
+            from maqp.zoo import resolve_zoo_spec
+
+            weights = resolve_zoo_spec(weights)  # 'zoo:NAME' → the bundled / on-demand file
             model = load_model(weights, arch=arch)
             size = int(input_size or model.config.input_size)
             sha = None if allow_other_network else sha256_file(weights)
+            # an exported zoo file (e.g. float16) is still the network its patch was trained on: compare the
+            # training run's SHA-256 and the tensor digest too, as maqp demo / drd do
+            from maqp.experiments.demo import weights_identity
+
+            ident = None if allow_other_network else weights_identity(weights, model)
             patches = {}
             for key, path in (("rgbd", patch), ("rgb", rgb_patch)):
                 if path is None:
@@ -85,7 +93,7 @@ def register(app: typer.Typer) -> None:
                 p = load_patch(path)
                 check_patch_for_network(p, size, model.config.in_channels, arch=model.config.name,
                                         weights_sha256=sha, allow_other_network=allow_other_network,
-                                        source=str(path))
+                                        source=str(path), weights_identity=ident)
                 if key == "rgb" and p.modalities != "rgb":
                     typer.echo(f"note: {path} pastes {p.modalities!r}; the rgb_patch row uses its RGB part only",
                                err=True)
