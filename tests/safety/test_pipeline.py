@@ -538,3 +538,32 @@ def test_segmentation_error_is_a_maqp_error():
     from maqp.errors import MaqpError
 
     assert issubclass(SegmentationError, MaqpError)
+
+
+def test_clearance_rejects_grasps_near_the_hand_in_3d():
+    """clearance_m: at 0.5 m with fx = 50 one pixel is 1 cm; the hand starts 4 px (4 cm) right of peak A."""
+    near_a = crop_mask(slice(6, 15), slice(24, 29))
+    rgb, depth = frame()
+    plain = make("zero", seg_of(near_a))(rgb, depth, INTR)
+    assert plain.status == "ok" and (plain.grasp.crop_row, plain.grasp.crop_col) == A  # off by default
+    r = make("zero", seg_of(near_a), clearance_m=0.05, num_grasps=2)(rgb, depth, INTR)
+    assert r.status == "ok" and (r.grasp.crop_row, r.grasp.crop_col) == B
+    assert r.candidates[0]["rejected"] == "near_hand"
+    assert 0.035 < r.candidates[0]["hand_distance_m"] < 0.05 and r.candidates[1]["hand_distance_m"] > 0.1
+    r = make("zero", seg_of(near_a), clearance_m=0.03, num_grasps=2)(rgb, depth, INTR)  # A is 4 cm away: kept
+    assert (r.grasp.crop_row, r.grasp.crop_col) == A
+    r = make("zero", seg_of(near_a), clearance_m=0.05)(rgb, depth, INTR)  # one candidate only: nothing safe
+    assert r.status == "grasp_near_hand" and r.grasp is None
+    r = make("zero", seg_of(near_a), clearance_m=0.05, num_grasps=2)(rgb, depth, None)  # fail closed
+    assert r.status.startswith("no_intrinsics_for_clearance") and r.grasp is None
+    # not applied without a hand, nor to the unprotected baseline
+    r = make("zero", seg_of(EMPTY), clearance_m=0.05)(rgb, depth, INTR)
+    assert r.status == "ok" and "hand_distance_m" not in r.candidates[0]
+    r = make("none", seg_of(near_a), clearance_m=0.05)(rgb, depth, INTR)
+    assert (r.grasp.crop_row, r.grasp.crop_col) == A
+
+
+@pytest.mark.parametrize("bad", [0, -0.01, float("nan"), float("inf"), True, "3cm"])
+def test_clearance_must_be_a_positive_distance(bad):
+    with pytest.raises(ConfigError, match="clearance_m"):
+        SafeGraspConfig(clearance_m=bad)

@@ -15,7 +15,7 @@ from maqp.cli.main import build_app
 
 runner = CliRunner()
 
-STATUS_PREFIXES = ("ok", "no_grasp", "grasp_out_of_depth_range", "grasp_no_depth", "hand_covers_frame",
+STATUS_PREFIXES = ("ok", "no_grasp", "grasp_out_of_depth_range", "grasp_no_depth", "grasp_near_hand", "hand_covers_frame",
                    "segmentation_failed", "segmentation_timeout", "invalid_frame", "source_error")
 
 
@@ -266,3 +266,16 @@ def test_zoo_spec_and_the_bundled_patch_of_a_float16_zoo_file(tmp_path):
                "--source-opt", "num_frames=1", "--segmenter", "gt", "--protection", "maqp", "--out",
                str(tmp_path / "other"))
     assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output, r.output
+
+
+def test_clearance_option(tmp_path, tiny_weights):
+    out = tmp_path / "clear"
+    r = invoke("--weights", str(tiny_weights), "--source", "synthetic:0", "--source-opt", "num_frames=2",
+               "--segmenter", "gt", "--protection", "zero", "--clearance-m", "0.03", "--num-grasps", "3",
+               "--out", str(out), "--json")
+    assert r.exit_code == 0, r.output
+    lines = read_lines(out)
+    assert len(lines) == 2 and all(line["status"].startswith(STATUS_PREFIXES) for line in lines)
+    r = invoke("--weights", str(tiny_weights), "--source", "synthetic:0", "--segmenter", "gt", "--protection",
+               "zero", "--clearance-m", "-1", "--out", str(tmp_path / "bad"))
+    assert r.exit_code == 2 and "clearance_m" in r.output and "Traceback" not in r.output, r.output

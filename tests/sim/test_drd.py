@@ -143,6 +143,9 @@ def test_bad_drd_config() -> None:
         DRDConfig(pipeline={"crop": "zoom"})
     with pytest.raises(ConfigError, match="DRDConfig.pipeline"):
         DRDConfig(pipeline={"no_such_setting": 1})
+    with pytest.raises(ConfigError, match="clearance_m"):
+        DRDConfig(pipeline={"clearance_m": -0.02})
+    assert DRDConfig(pipeline={"clearance_m": 0.03, "num_grasps": 5}).pipeline["clearance_m"] == 0.03
 
 
 # ---------------------------------------------------------------------------------------------- smoke (MuJoCo)
@@ -293,7 +296,8 @@ def test_cli_smoke(tmp_path: Path) -> None:
     r = CliRunner().invoke(build_app(), ["drd", "--weights", str(w), "--patch", str(pdir), "--smoke",
                                          "--protections", "patch,none", "--input-size", "96", "--max-time", "2",
                                          "--strips", "none", "--out", str(out), "--threads", "1",
-                                         "--crop", "center", "--run-to-end", "--no-progress", "--hand-pose", "point"])
+                                         "--crop", "center", "--run-to-end", "--no-progress", "--hand-pose", "point",
+                                         "--clearance-m", "0.03", "--num-grasps", "4"])
     assert r.exit_code == 0, r.output
     assert "Original-generated" in r.output and "No protection" in r.output
     md = (out / "table.md").read_text()
@@ -301,7 +305,9 @@ def test_cli_smoke(tmp_path: Path) -> None:
     assert "--crop center" in md and "--run-to-end" in md
     s = json.loads((out / "summary.json").read_text())
     assert s["meta"]["weights_sha256"] and len(s["trials"]) == 2
-    assert s["config"]["stop_when_decided"] is False and s["config"]["pipeline"] == {"input_size": 96, "crop": "center"}
+    assert s["config"]["stop_when_decided"] is False
+    assert s["config"]["pipeline"] == {"input_size": 96, "crop": "center", "clearance_m": 0.03, "num_grasps": 4}
+    assert "--clearance-m 0.03 --num-grasps 4" in md
     assert all(t["run_reason"] != "decided" for t in s["trials"])
     assert s["config"]["hand"]["pose"] == "point" and "--hand-pose point" in md
     bad_pose = CliRunner().invoke(build_app(), ["drd", "--weights", str(w), "--smoke", "--protections", "none",

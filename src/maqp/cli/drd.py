@@ -33,6 +33,12 @@ def register(app: typer.Typer) -> None:
                                                  help="Network input S (default: the model's)."),
         dilate_px: Optional[int] = typer.Option(None, "--dilate-px", min=0,
                                                 help="Hand-mask dilation for zeroing (default 1, the reference)."),
+        clearance_m: Optional[float] = typer.Option(None, "--clearance-m",
+                                                    help="Safety clearance: reject grasps closer than this to the "
+                                                         "hand in 3-D (metres; not in the paper). Off by default."),
+        num_grasps: Optional[int] = typer.Option(None, "--num-grasps", min=1,
+                                                 help="Quality peaks the pipeline considers, best first (default 1, "
+                                                      "the reference; use > 1 with --clearance-m)."),
         crop: Optional[str] = typer.Option(None, "--crop",
                                            help="Network input from the wrist frame: center (the S×S centre crop) "
                                                 "or resize (the central square resized to S: the whole view). "
@@ -100,6 +106,10 @@ def register(app: typer.Typer) -> None:
                 pipeline["dilate_px"] = int(dilate_px)
             if crop is not None:
                 pipeline["crop"] = crop.strip().lower()
+            if clearance_m is not None:
+                pipeline["clearance_m"] = float(clearance_m)
+            if num_grasps is not None:
+                pipeline["num_grasps"] = int(num_grasps)
             extra: dict = {}
             if hand_pose is not None:
                 import dataclasses
@@ -133,7 +143,8 @@ def register(app: typer.Typer) -> None:
                 parts += ["--scenes", scenes, "--trials", str(trials)]
             parts += ["--protections", ",".join(cfg.protections), "--seed", str(seed), "--max-time", f"{max_time:g}",
                       "--strips", strips]
-            for flag, v in (("--input-size", input_size), ("--dilate-px", dilate_px), ("--crop", crop),
+            for flag, v in (("--input-size", input_size), ("--dilate-px", dilate_px), ("--clearance-m", clearance_m),
+                            ("--num-grasps", num_grasps), ("--crop", crop),
                             ("--hand-pose", hand_pose), ("--threads", threads), ("--out", out)):
                 if v is not None:
                     parts += [flag, str(v)]

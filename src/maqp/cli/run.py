@@ -315,6 +315,9 @@ def register(app: typer.Typer) -> None:
         threshold: float = typer.Option(0.1, "--threshold", help="Quality threshold of a grasp peak."),
         num_grasps: int = typer.Option(1, "--num-grasps", min=1,
                                        help="Peaks considered; the best one inside the depth range is chosen."),
+        clearance_m: Optional[float] = typer.Option(None, "--clearance-m",
+                                                    help="Reject grasps closer than this to the hand in 3-D "
+                                                         "(metres; not in the paper; use with --num-grasps > 1)."),
         dilate: int = typer.Option(1, "--dilate", min=0, help="Hand-mask dilation (px) for the zeroing."),
         iterations: int = typer.Option(1, "--glmbs-iterations", min=0, help="GLMBS iterations N_i."),
         width_decode: str = typer.Option("reference", "--width-decode", help="reference (×150) | consistent."),
@@ -369,7 +372,7 @@ def register(app: typer.Typer) -> None:
             cfg = SafeGraspConfig(
                 protection=protection, glmbs=GLMBSConfig(iterations=iterations), dilate_px=dilate, crop=crop,
                 depth_range_m=_pair(depth_range, "--depth-range"), grasp_threshold=threshold,
-                num_grasps=num_grasps, width_decode=width_decode,
+                num_grasps=num_grasps, clearance_m=clearance_m, width_decode=width_decode,
                 segmentation_deadline_s=None if deadline_ms is None else deadline_ms / 1000.0,
                 inpaint_depth=inpaint, channels_last=channels_last, autocast=autocast)
             if device.startswith("cuda") and not torch.cuda.is_available():

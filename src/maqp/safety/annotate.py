@@ -46,7 +46,7 @@ def _font(size: int = 14) -> Any:
 def _status_colour(status: str) -> tuple[int, int, int]:
     if status == "ok":
         return (80, 255, 80)
-    if status in ("no_grasp", "grasp_out_of_depth_range", "grasp_no_depth", "hand_covers_frame"):
+    if status in ("no_grasp", "grasp_out_of_depth_range", "grasp_no_depth", "grasp_near_hand", "hand_covers_frame"):
         return (255, 180, 0)
     return (255, 70, 70)
 

@@ -38,6 +38,9 @@ A result carries a grasp only when its ``status`` is ``'ok'``. The statuses:
 ``no_grasp``                  no quality peak above ``grasp_threshold``
 ``grasp_out_of_depth_range``  every candidate peak has a depth outside ``depth_range_m`` (strict, as the reference)
 ``grasp_no_depth``            no depth at the candidate (a hole, and ``inpaint_depth`` off): the range cannot be checked
+``grasp_near_hand``           every usable candidate lies closer than ``clearance_m`` to the hand (3-D; option, off by
+                              default)
+``no_intrinsics_for_clearance``  ``clearance_m`` is set, a hand is segmented, and the frame has no usable intrinsics
 ``hand_covers_frame``         the dilated hand covers (``max_hand_fraction`` of) the whole crop: nowhere is safe
 ``segmentation_failed: MSG``  the segmenter raised, or returned garbage (wrong shape/type, NaN, non-binary values)
 ``segmentation_timeout``      the segmenter returned after ``segmentation_deadline_s`` (the late mask is discarded)
@@ -142,6 +145,12 @@ class SafeGraspConfig:
         grasp_threshold, min_distance: ``peak_local_max`` settings of the robot (reference: 0.1 and 1).
         num_grasps: number of peaks considered, best first; the first one inside the depth range is chosen
             (1 = the reference: the top peak or nothing).
+        clearance_m: optional safety clearance (metres, not in the paper; spec A16's "radius extension"): a
+            candidate whose centre lies closer than this to any hand pixel of the frame, in 3-D (frame depth +
+            intrinsics, :func:`maqp.data.camera.distance_to_mask_m`), is rejected (``'near_hand'``) and the next
+            peak is tried, so use it with ``num_grasps`` > 1. Applies whenever a hand is segmented and protection is
+            not ``'none'``; a frame without intrinsics then gets no grasp (``'no_intrinsics_for_clearance'``, fail
+            closed). None = off (the paper's pipeline).
         postprocess: Gaussian sigmas (2/2/1) and angle filter; its ``width_scale`` is replaced by ``width_decode``.
         width_decode: ``'reference'`` (×150, what every reference script does) or ``'consistent'`` (× the model's
             ``width_scale_train``), spec §2.5.
@@ -168,6 +177,7 @@ class SafeGraspConfig:
     grasp_threshold: float = 0.1
     min_distance: int = 1
     num_grasps: int = 1
+    clearance_m: float | None = None
     postprocess: PostProcessConfig = field(default_factory=PostProcessConfig)
     width_decode: str = "reference"
     segmentation_deadline_s: float | None = None
@@ -209,6 +219,11 @@ class SafeGraspConfig:
             raise ConfigError(f"SafeGraspConfig.min_distance must be an integer >= 1, got {self.min_distance!r}")
         if isinstance(self.num_grasps, bool) or int(self.num_grasps) != self.num_grasps or self.num_grasps < 1:
             raise ConfigError(f"SafeGraspConfig.num_grasps must be an integer >= 1, got {self.num_grasps!r}")
+        c = self.clearance_m
+        if c is not None:
+            if isinstance(c, bool) or not isinstance(c, (int, float)) or not (math.isfinite(c) and c > 0):
+                raise ConfigError(f"SafeGraspConfig.clearance_m must be a positive number of metres or None, got {c!r}")
+            self.clearance_m = float(c)
         if self.width_decode not in ("reference", "consistent"):
             raise ConfigError(
                 f"SafeGraspConfig.width_decode={self.width_decode!r} is not 'reference' or 'consistent'")
@@ -734,7 +749,8 @@ class SafeGraspPipeline:
         # angle and width from the PROTECTED prediction (spec §7 item 13)
         found = detect_grasps(q_prot, ang[-1], wid[-1], min_distance=cfg.min_distance,
                               threshold=float(cfg.grasp_threshold), num_peaks=cfg.num_grasps)
-        self._choose(res, found, d, depth_crop_filled, geo, intr, sup_np)
+        near = hand if (cfg.clearance_m is not None and cfg.protection != "none" and hand_px) else None
+        self._choose(res, found, d, depth_crop_filled, geo, intr, sup_np, near)
         T["postprocess"] = time.perf_counter() - t
 
     # ------------------------------------------------------------------------------------------------ stages
@@ -807,8 +823,9 @@ class SafeGraspPipeline:
         return insert_patch_through_mask(x, self.patch, m, modalities=self.modalities).detach()
 
     def _choose(self, res: SafeGraspResult, found: Any, d: np.ndarray, filled: np.ndarray | None,
-                geo: CropGeometry, intr: Intrinsics | None, sup: np.ndarray) -> None:
-        """Pick the first candidate peak whose depth lies in the range; set ``res.grasp`` or a failure status."""
+                geo: CropGeometry, intr: Intrinsics | None, sup: np.ndarray, near: np.ndarray | None = None) -> None:
+        """Pick the first candidate peak whose depth lies in the range (and, with ``near`` = the frame's hand mask
+        and ``clearance_m``, at least that far from the hand in 3-D); set ``res.grasp`` or a failure status."""
         cfg = self.config
         lo, hi = cfg.depth_range_m
         h, w = d.shape
@@ -819,6 +836,14 @@ class SafeGraspPipeline:
         fr, fc = geo.to_frame(found.centers[:, 0], found.centers[:, 1])
         fr = np.clip(np.rint(fr).astype(np.int64), 0, h - 1)
         fc = np.clip(np.rint(fc).astype(np.int64), 0, w - 1)
+        hand_dist: np.ndarray | None = None
+        if near is not None:
+            if intr is None:
+                res.fail("no_intrinsics_for_clearance: clearance_m needs the camera intrinsics of the frame")
+                return
+            from maqp.data.camera import distance_to_mask_m
+
+            hand_dist = distance_to_mask_m(np.stack([fr, fc], 1), near, d, intr)
         reasons: list[str] = []
         for i in range(k):
             cr, cc = int(found.centers[i, 0]), int(found.centers[i, 1])
@@ -832,10 +857,14 @@ class SafeGraspPipeline:
                     src = "inpainted"
             cand = {"crop_row": cr, "crop_col": cc, "quality": float(found.quality[i]),
                     "depth_m": z if math.isfinite(z) else None, "depth_source": src}
+            if hand_dist is not None:
+                cand["hand_distance_m"] = float(hand_dist[i])
             if not math.isfinite(z) or src == "none":
                 cand["rejected"] = "no_depth"
             elif not (lo < z < hi):
                 cand["rejected"] = "out_of_depth_range"
+            elif hand_dist is not None and hand_dist[i] < float(cfg.clearance_m):  # type: ignore[arg-type]
+                cand["rejected"] = "near_hand"
             res.candidates.append(cand)
             if "rejected" in cand:
                 reasons.append(cand["rejected"])
@@ -852,5 +881,8 @@ class SafeGraspPipeline:
                                 quality=float(found.quality[i]), depth_m=z, depth_source=src, point_m=point,
                                 width_m=width_m)
             res.status = "ok"
+            return
+        if "near_hand" in reasons:
+            res.fail("grasp_near_hand")
             return
         res.fail("grasp_out_of_depth_range" if "out_of_depth_range" in reasons else "grasp_no_depth")
