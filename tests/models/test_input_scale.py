@@ -99,3 +99,17 @@ def test_train_records_input_scale_and_load_model_rebuilds_it(tmp_path):
         "train", "--arch", "ggcnn", "--dataset", "cornell", "--root", str(root), "--input-scale", "0",
         "--quiet", "--out", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "input_scale" in r.output and "Traceback" not in r.output, r.output
+
+
+def test_sidecar_input_size_is_checked_at_the_recorded_scale(tmp_path):
+    """50 px is no GG-CNN side at scale 1 (not a multiple of 12) but is at 0.5 (→ 24 px inside)."""
+    m = create_model("ggcnn", channel_size=8)
+    p = tmp_path / "w.safetensors"
+    base = {"arch": "ggcnn", "in_channels": 4, "channel_size": 8, "input_size": 50}
+    save_weights(p, m.state_dict(), dict(base, input_scale=0.5))
+    back = load_model(p)
+    assert back.config.input_size == 50 and back.config.net_side(50) == 24
+    assert back(torch.zeros(1, 4, 50, 50))[0].shape == (1, 1, 50, 50)
+    save_weights(p, m.state_dict(), base)
+    with pytest.raises(WeightsError, match="input_size 50 is invalid"):
+        load_model(p)

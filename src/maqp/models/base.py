@@ -50,7 +50,8 @@ class ModelConfig:
             N×C×H×W input to :meth:`net_side` (H)×(W) (bilinear, antialiased), runs the layers there and resizes
             the four outputs back to H×W (bilinear). 1.0 (every architecture's default and every public
             checkpoint) runs the layers on the input itself. A smaller value widens the receptive field in input
-            pixels: the zoo GG-CNN uses 0.48 (300 → 144), so its 45-px field spans 94 px of the crop.
+            pixels: the zoo GG-CNN uses 0.32 (300 → 96), where the input gradient of one output pixel spans 181 px
+            of the crop instead of 45.
         size_rule: ``size_rule(side) -> None`` when the network maps a side×side input to side×side outputs, else
             an error message (applied to height and width separately).
         preprocessing: input normalisation, see ``default_preprocessing``.

@@ -95,8 +95,8 @@ def create_model(
     if scale != 1.0:
         model.config = dataclasses.replace(model.config, input_scale=scale)
         if model.config.net_side(model.config.input_size) <= 0:
-            raise ConfigError(f"{name}: input_scale {scale:g} leaves no usable side for its {model.config.input_size}-px "
-                              "input")
+            raise ConfigError(f"{name}: input_scale {scale:g} leaves no usable side for its "
+                              f"{model.config.input_size}-px input")
     if pretrained is not None:
         state_dict = _read_safetensors(pretrained)
         load_state_dict_checked(model, state_dict, source=str(pretrained))

@@ -310,23 +310,21 @@ def load_model(path: str | os.PathLike[str], arch: str | None = None, **kw: Any)
     if overrides:
         import dataclasses
 
-        if "input_size" in overrides:
-            overrides["input_size"] = int(overrides["input_size"])
-            problem = model.config.check_size(overrides["input_size"])
-            if problem:
-                raise WeightsError(f"{p}: sidecar input_size {overrides['input_size']} is invalid: {problem}")
-        if "width_scale_train" in overrides:
-            overrides["width_scale_train"] = float(overrides["width_scale_train"])
-        if "input_scale" in overrides:
+        if "input_scale" in overrides:  # first: which input sizes are valid depends on it
             from maqp.models.base import validate_input_scale
 
             try:
                 overrides["input_scale"] = validate_input_scale(name, overrides["input_scale"])
             except ConfigError as e:
                 raise WeightsError(f"{p}: sidecar {e}") from None
+        if "input_size" in overrides:
+            overrides["input_size"] = int(overrides["input_size"])
+        if "width_scale_train" in overrides:
+            overrides["width_scale_train"] = float(overrides["width_scale_train"])
         model.config = dataclasses.replace(model.config, **overrides)
         if "input_size" in overrides or "input_scale" in overrides:
             problem = model.config.check_size(model.config.input_size)
             if problem:
-                raise WeightsError(f"{p}: sidecar input_size / input_scale unusable: {problem}")
+                what = " / ".join(f"{k} {overrides[k]}" for k in ("input_size", "input_scale") if k in overrides)
+                raise WeightsError(f"{p}: sidecar {what} is invalid: {problem}")
     return model.eval()
