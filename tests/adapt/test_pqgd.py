@@ -39,6 +39,13 @@ def _setup(n: int = 2, s: int = 10):
     return x, mask
 
 
+def _masked_quality(net: nn.Module, z: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-sample mean of the min-max normalised quality inside ``mask`` (N)."""
+    with torch.no_grad():
+        q = minmax_normalise(net(z)[0], 1e-8)
+    return (q * mask).sum(dim=(1, 2, 3)) / mask.sum(dim=(1, 2, 3))
+
+
 def test_sign_step_inside_mask_only() -> None:
     x, mask = _setup()
     out = pqgd(Linear(), x, mask, eps=8 / 255, alpha=0.008, iterations=1)
@@ -109,13 +116,8 @@ def test_pqgd_raises_masked_quality_on_a_nonlinear_net() -> None:
     mask = torch.zeros(4, 1, 16, 16, dtype=torch.bool)
     mask[:, :, 4:12, 4:12] = True
 
-    def masked_mean(z: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            q = minmax_normalise(net(z)[0], 1e-8)
-        return (q * mask).sum(dim=(1, 2, 3)) / mask.sum(dim=(1, 2, 3))
-
     out = pqgd(net, x, mask, alpha=1e-3, eps=1e-3)
-    assert bool((masked_mean(out) > masked_mean(x)).all())
+    assert bool((_masked_quality(net, out, mask) > _masked_quality(net, x, mask)).all())
 
 
 def test_loss_means_give_the_same_sign_step_and_shapes_are_derived() -> None:
@@ -146,12 +148,7 @@ def test_pqgd_through_a_network_run_at_a_reduced_input_scale() -> None:
     mask = torch.zeros(2, 1, 48, 48, dtype=torch.bool)
     mask[:, :, 12:36, 12:36] = True
 
-    def masked_mean(z: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            q = minmax_normalise(net(z)[0], 1e-8)
-        return (q * mask).sum(dim=(1, 2, 3)) / mask.sum(dim=(1, 2, 3))
-
     out = pqgd(net, x, mask, alpha=0.02, eps=0.02, iterations=3)
     m4 = mask.expand_as(x)
     assert torch.equal(out[~m4], x[~m4]) and float((out - x).abs()[m4].max()) > 0
-    assert bool((masked_mean(out) > masked_mean(x)).all())
+    assert bool((_masked_quality(net, out, mask) > _masked_quality(net, x, mask)).all())

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from maqp.errors import ConfigError
@@ -203,8 +204,6 @@ def _run_rescaled(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``fn`` on x resized to ``cfg.net_side`` (bilinear, antialiased when shrinking), outputs resized back to x's
     H×W (bilinear). Both resizes map the full extent onto the full extent (align_corners False)."""
-    import torch.nn.functional as F
-
     h, w = int(x.shape[-2]), int(x.shape[-1])
     size = (cfg.net_side(h), cfg.net_side(w))
     y = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=size[0] < h or size[1] < w)
