@@ -42,3 +42,32 @@ def test_masks_and_errors():
     with pytest.raises(DataError, match="shape"):
         inpaint_missing(full, np.zeros((3, 4), bool))
     assert inpaint_missing(np.array([[1, 0], [3, 3]], np.uint16)).dtype == np.float32
+
+
+def test_one_valid_pixel_fills_fast_with_its_value():
+    """A 480×640 depth with one valid pixel was a 77 s / 814 MB sparse solve; the too-large hole now takes the
+    nearest valid pixel (measured here: well under a second)."""
+    import time
+
+    d = np.zeros((480, 640), np.float32)
+    d[240, 320] = 0.7
+    t0 = time.perf_counter()
+    out = inpaint_missing(d)
+    elapsed = time.perf_counter() - t0
+    assert elapsed < 1.0, f"took {elapsed:.2f} s"
+    np.testing.assert_array_equal(out, np.float32(0.7))
+
+
+def test_large_holes_take_the_nearest_value_small_ones_stay_harmonic():
+    from maqp.data.inpaint import MAX_HARMONIC_HOLE
+
+    yy, xx = np.mgrid[0:400, 0:400]
+    ramp = (0.8 + 0.001 * yy).astype(np.float64)
+    holed = ramp.copy()
+    holed[:, :200] = 0  # one 80 000-px hole (> MAX_HARMONIC_HOLE): nearest valid pixel = column 200 of its row
+    holed[300:305, 300:305] = 0  # a small interior hole: harmonic, exact on a ramp
+    assert 400 * 200 > MAX_HARMONIC_HOLE
+    out = inpaint_missing(holed)
+    np.testing.assert_allclose(out[:, :200], np.repeat(ramp[:, 200:201], 200, axis=1))
+    np.testing.assert_allclose(out[300:305, 300:305], ramp[300:305, 300:305], atol=1e-9)
+    assert out.min() >= ramp[:, 200:].min() and out.max() <= ramp.max()

@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from maqp.data.checks import check_rects_in_image
 from maqp.data.config import DataConfig
 from maqp.data.pipeline import ROTATIONS, Geometry, process_depth, process_mask, process_rects, process_rgb
 from maqp.errors import ConfigError, DataError
@@ -56,6 +57,8 @@ class GraspDataset(torch.utils.data.Dataset):
         self.epoch: int = 0
         self.split: str = "all"
         self.source_indices: np.ndarray = np.zeros(0, dtype=np.int64)
+        #: ``{item id: message}`` of the items whose depth did not look like metres (see :meth:`sample`)
+        self.depth_warnings: dict[str, str] = {}
 
     # ------------------------------------------------------------------ loaders (subclasses)
     def __len__(self) -> int:
@@ -158,14 +161,40 @@ class GraspDataset(torch.utils.data.Dataset):
             raise IndexError(f"index {int(i)} out of range for a dataset of {n} items")
         return j
 
+    def describe_item(self, i: int, kind: str) -> str:
+        """``'<name> item <i> (<id>)'``, followed by the file of item ``i`` holding ``kind`` (``'depth'`` or
+        ``'rects'``) when the records name it (for messages)."""
+        attrs = {"depth": ("depth_path",), "rects": ("rects_path", "grasps_path")}.get(kind, ())
+        rec = self.records[i] if self.records is not None and 0 <= i < len(self.records) else None
+        where = f"{self.name} item {i} ({self.item_id(i)})"
+        for a in attrs:
+            v = getattr(rec, a, None)
+            if v is not None:
+                return f"{where}, {kind} file {v}"
+        return where
+
     def _filled_depth(self, i: int) -> np.ndarray:
-        """``load_depth(i)`` with missing readings (0, negative, NaN) inpainted (:mod:`maqp.data.inpaint`)."""
+        """``load_depth(i)`` with missing readings (0, negative, NaN) inpainted (:mod:`maqp.data.inpaint`), after the
+        units check of :meth:`sample`."""
+        import warnings
+
+        from maqp.data.checks import DepthUnitsWarning, depth_problem
         from maqp.data.inpaint import inpaint_missing, missing_depth_mask
 
         depth = np.asarray(self.load_depth(i))
         if depth.ndim != 2:
             raise DataError(f"{self.name} item {i} ({self.item_id(i)}): depth must be H×W, got shape {depth.shape}")
         missing = missing_depth_mask(depth)
+        problem, absurd = depth_problem(depth, missing)
+        if problem is not None:
+            msg = f"{self.describe_item(i, 'depth')}: {problem}"
+            if self.config.strict_depth:
+                raise DataError(f"{msg} (refused: strict depth checking is on)")
+            if not self.depth_warnings:
+                warnings.warn(f"{msg}; depth is expected in metres (strict depth checking refuses such items)",
+                              DepthUnitsWarning, stacklevel=3)
+            self.depth_warnings[self.item_id(i)] = msg
+            missing = missing | absurd  # readings beyond any camera's range are no readings
         if missing.any():
             try:
                 depth = inpaint_missing(depth, missing)
@@ -182,7 +211,13 @@ class GraspDataset(torch.utils.data.Dataset):
         """Build item ``i`` with the given augmentation (``rot`` radians, ``zoom`` in (0, 1]).
 
         Missing depth readings (0, negative or NaN) are inpainted first (harmonic fill, as the loaders of Cornell
-        and OCID do for their depth). Returns a dict: ``'x'`` float32 tensor ``C×S×S`` (depth first), ``'pos'``,
+        and OCID do for their depth). Depth must be metres: when it does not look like it (readings above
+        :data:`maqp.data.checks.MAX_DEPTH_M`, or a median valid reading above
+        :data:`maqp.data.checks.MM_MEDIAN_M` = 20 m, i.e. millimetres) the item is refused with a
+        :class:`DataError` naming the depth file under ``DataConfig.strict_depth``; otherwise it is used, recorded
+        in ``self.depth_warnings`` (``{item id: message}``; a :class:`maqp.data.checks.DepthUnitsWarning` is issued
+        for the first one), and the absurd readings are treated as missing. A rectangle corner more than one image
+        size outside the image is a DataError naming the rectangle file. Returns a dict: ``'x'`` float32 tensor ``C×S×S`` (depth first), ``'pos'``,
         ``'cos'``, ``'sin'``, ``'width'`` float32 ``1×S×S``, ``'rects'`` float64 ``(N,4,2)`` in sample coordinates, ``'index'`` int, ``'rot'`` and
         ``'zoom'`` floats, and ``'hand_mask'`` bool ``1×S×S`` when the item has a hand mask. ``exact=True`` runs
         every skimage step as the reference does, even identities (for tests).
@@ -203,6 +238,7 @@ class GraspDataset(torch.utils.data.Dataset):
         if len(set(shapes.values())) != 1:
             raise DataError(f"{self.name} item {i} ({self.item_id(i)}): image sizes differ: {shapes}")
         shape = next(iter(shapes.values()))
+        check_rects_in_image(rects, shape, self.describe_item(i, "rects"))
         if self.geometry == "whole":
             g = Geometry.whole(shape, s, rot, zoom, exact=exact)
         else:

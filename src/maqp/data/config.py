@@ -31,6 +31,9 @@ class DataConfig:
         width_scale: width-target normaliser in pixels; ``None`` -> ``input_size / 2`` (skumra/QFAAP).
         seed: augmentation seed. With a seed the draws of item ``i`` are a pure function of
             ``(seed, epoch, i)`` (see :meth:`maqp.data.GraspDataset.set_epoch`); ``None`` draws fresh OS entropy.
+        strict_depth: refuse (DataError) depth that does not look like metres - a median valid reading above 20 m
+            (millimetres) or readings above 10 km (``1e30``) - instead of warning (see
+            :meth:`maqp.data.GraspDataset.sample`; ``maqp evaluate --strict-depth``).
     """
 
     input_size: int = 224
@@ -41,6 +44,7 @@ class DataConfig:
     zoom_range: tuple[float, float] = (0.5, 1.0)
     width_scale: float | None = None
     seed: int | None = None
+    strict_depth: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -67,6 +71,8 @@ class DataConfig:
         if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int)
                                       or self.seed < 0):
             raise ConfigError(f"DataConfig.seed: expected a non-negative integer or None, got {self.seed!r}")
+        if not isinstance(self.strict_depth, bool):
+            raise ConfigError(f"DataConfig.strict_depth: expected True or False, got {self.strict_depth!r}")
 
     @property
     def in_channels(self) -> int:

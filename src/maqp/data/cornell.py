@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from maqp.data.base import GraspDataset
+from maqp.data.checks import check_rect_values, read_pil_image, read_tiff_array
 from maqp.data.config import DataConfig
 from maqp.data.registry import register_dataset
 from maqp.errors import DataError
@@ -55,8 +56,9 @@ def parse_cornell_rects(path: str | os.PathLike) -> tuple[np.ndarray, int]:
         rectangles skipped because they hold a non-finite value.
 
     Raises:
-        DataError: unreadable file, a line without exactly two numbers, or a non-blank line count that is not a
-        multiple of 4 (each naming the file).
+        DataError: unreadable file, a line without exactly two numbers, a finite value beyond
+        :data:`maqp.data.checks.MAX_RECT_COORD` (``1e300``), or a non-blank line count that is not a multiple of 4
+        (each naming the file, and the line where there is one).
     """
     p = Path(path)
     try:
@@ -84,49 +86,31 @@ def parse_cornell_rects(path: str | os.PathLike) -> tuple[np.ndarray, int]:
             except ValueError:
                 raise DataError(f"rectangle file {p}, line {lineno}: not a number: {' '.join(parts)!r}") from None
         raise  # pragma: no cover
+    check_rect_values(xy, [lineno for lineno, _ in lines], p)  # 1e300 and the like: corrupt, not skipped
     pts = np.round(xy[:, ::-1]).reshape(-1, 4, 2)  # (row, col) = (round(y), round(x))
     ok = np.isfinite(pts).all(axis=(1, 2))
     return np.ascontiguousarray(pts[ok]), int((~ok).sum())
 
 
 def read_depth_tiff(path: str | os.PathLike) -> np.ndarray:
-    """Read a float depth TIFF (``H×W``, metres) as float32; :class:`DataError` naming the file if missing/corrupt."""
-    import tifffile
-
+    """Read a float depth TIFF (``H×W``, metres) as float32; :class:`DataError` naming the file if missing, corrupt,
+    truncated or larger than :data:`maqp.data.checks.MAX_IMAGE_PIXELS`."""
     p = Path(path)
-    if not p.is_file():
-        raise DataError(f"depth file not found: {p}")
-    try:
-        d = tifffile.imread(str(p))
-    except Exception as e:  # tifffile raises many types for corrupt files
-        raise DataError(f"cannot read depth TIFF {p} (corrupt or not a TIFF): {e}") from None
-    d = np.asarray(d)
+    d = read_tiff_array(p, "depth TIFF")
     if d.ndim == 3 and d.shape[-1] == 1:
         d = d[..., 0]
     if d.ndim != 2 or d.size == 0:
         raise DataError(f"cannot read depth TIFF {p}: it holds an array of shape {d.shape}, expected a "
                         f"single-channel H×W image (corrupt or not a depth file)")
+    if not (np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer)):
+        raise DataError(f"depth TIFF {p} holds {d.dtype} values, expected numbers (metres)")
     return d.astype(np.float32, copy=False)
 
 
 def read_rgb_png(path: str | os.PathLike) -> np.ndarray:
     """Read an 8-bit colour image as uint8 ``H×W×3`` (grey/RGBA/palette converted); :class:`DataError` naming the
-    file if missing/corrupt."""
-    from PIL import Image, UnidentifiedImageError
-
-    p = Path(path)
-    if not p.is_file():
-        raise DataError(f"RGB image not found: {p}")
-    try:
-        with Image.open(p) as im:
-            im.load()
-            if im.mode not in ("RGB", "RGBA", "L", "P", "LA"):
-                raise DataError(f"RGB image {p} has mode {im.mode!r}, expected an 8-bit colour image")
-            arr = np.asarray(im.convert("RGB"))
-    except DataError:
-        raise
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
-        raise DataError(f"cannot read RGB image {p} (corrupt or not an image): {e}") from None
+    file if missing, corrupt, truncated or larger than :data:`maqp.data.checks.MAX_IMAGE_PIXELS`."""
+    arr, _ = read_pil_image(path, "RGB image", modes=("RGB", "RGBA", "L", "P", "LA"), convert="RGB")
     return np.ascontiguousarray(arr, dtype=np.uint8)
 
 
@@ -289,7 +273,8 @@ def generate_cornell_depth(root: str | os.PathLike, overwrite: bool = False, sha
 
     Each image is :func:`read_cornell_pcd` followed by :func:`maqp.data.inpaint.inpaint_missing` of the zero pixels
     (harmonic fill instead of OpenCV Navier-Stokes; see that module). Existing TIFFs are kept unless ``overwrite``.
-    Files are written atomically (temporary file + rename).
+    Files are written atomically (hidden temporary file ``.NAMEd.tiff.tmp`` in the same folder, fsync, rename); a
+    failed or interrupted write removes its temporary file.
 
     Args:
         root: Cornell folder (``root/<NN>/pcdNNNN.txt``, or the point clouds directly in ``root``).
@@ -322,13 +307,18 @@ def generate_cornell_depth(root: str | os.PathLike, overwrite: bool = False, sha
                 img = inpaint_missing(img, img == 0)
             except DataError as e:
                 raise DataError(f"point cloud {f}: {e}") from None
-            tmp = out.with_name(out.name + ".tmp")
+            tmp = out.with_name(f".{out.name}.tmp")
             try:
-                tifffile.imwrite(str(tmp), img.astype(np.float32))
+                with open(tmp, "wb") as fh:
+                    tifffile.imwrite(fh, img.astype(np.float32))
+                    fh.flush()
+                    os.fsync(fh.fileno())
                 os.replace(tmp, out)
-            except OSError as e:
+            except BaseException as e:  # a failed or interrupted write leaves no temporary file behind
                 tmp.unlink(missing_ok=True)
-                raise DataError(f"cannot write {out}: {e}") from None
+                if isinstance(e, OSError):
+                    raise DataError(f"cannot write {out}: {e.strerror or e}") from None
+                raise
             written.append(out)
         if progress is not None:
             progress(k + 1, len(files))

@@ -13,6 +13,14 @@ smooth depth). It is deterministic, linear (so the reference's "divide by max |v
 exact for locally linear depth away from the image border, never leaves the range of the known values (maximum
 principle) and takes ~0.1-0.2 s for a 640×480 image with 20 % missing pixels. ``skimage.restoration.
 inpaint_biharmonic`` was rejected: several times slower on images with many holes and it can overshoot.
+
+**Bounded cost.** The direct solve grows much faster than linearly with the size of one connected hole: a 640×480
+image with a single valid pixel (one 307 199-pixel hole) took 77 s and 814 MB. So each 4-connected hole larger than
+:data:`MAX_HARMONIC_HOLE` pixels (65 536, a 256×256 block: ~0.3 s), and every hole when the holes together exceed
+:data:`MAX_HARMONIC_TOTAL` pixels, is filled with the **nearest valid pixel** instead (exact Euclidean nearest, via
+``scipy.ndimage.distance_transform_edt``: milliseconds, and it also stays within the range of the known values).
+Smaller holes keep the harmonic fill, so the usual sensor holes are filled exactly as before. A 640×480 depth with
+one valid pixel now fills in ~0.02 s (tested: under a second).
 """
 
 from __future__ import annotations
@@ -21,7 +29,12 @@ import numpy as np
 
 from maqp.errors import DataError
 
-__all__ = ["inpaint_missing", "missing_depth_mask"]
+__all__ = ["inpaint_missing", "missing_depth_mask", "MAX_HARMONIC_HOLE", "MAX_HARMONIC_TOTAL"]
+
+#: a 4-connected hole larger than this (pixels) is filled with the nearest valid pixel, not the harmonic solve.
+MAX_HARMONIC_HOLE = 65_536
+#: when the holes together exceed this many pixels, every hole is filled with the nearest valid pixel.
+MAX_HARMONIC_TOTAL = 2_000_000
 
 
 def missing_depth_mask(depth: np.ndarray) -> np.ndarray:
@@ -33,7 +46,8 @@ def missing_depth_mask(depth: np.ndarray) -> np.ndarray:
 
 def inpaint_missing(depth: np.ndarray, missing: np.ndarray | None = None) -> np.ndarray:
     """Harmonic fill of the ``missing`` pixels of ``depth`` (``H×W``), returned as a new array of ``depth``'s float
-    dtype (float32 for integer input).
+    dtype (float32 for integer input). Holes larger than :data:`MAX_HARMONIC_HOLE` pixels (or all holes, beyond
+    :data:`MAX_HARMONIC_TOTAL` missing pixels) take the nearest valid pixel instead (module docstring).
 
     Args:
         depth: ``H×W`` image.
@@ -58,8 +72,12 @@ def inpaint_missing(depth: np.ndarray, missing: np.ndarray | None = None) -> np.
         return out.astype(out_dtype)
     if n == m.size:
         raise DataError("inpaint_missing: the depth image has no valid pixel to inpaint from")
-    h, w = d.shape
     out[m] = 0.0
+    m = _nearest_fill_large_holes(out, m)  # fills the large holes in place; the rest is solved exactly
+    n = int(m.sum())
+    if n == 0:
+        return out.astype(out_dtype)
+    h, w = d.shape
     rr, cc = np.nonzero(m)
     lin = np.full((h, w), -1, dtype=np.int64)
     lin[rr, cc] = np.arange(n)
@@ -84,3 +102,26 @@ def inpaint_missing(depth: np.ndarray, missing: np.ndarray | None = None) -> np.
                       shape=(n, n))
     out[rr, cc] = spsolve(a, rhs)
     return out.astype(out_dtype)
+
+
+def _nearest_fill_large_holes(out: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Fill (in ``out``, in place) the holes of ``m`` too large for the direct solve with the nearest valid pixel;
+    returns the mask of the holes left for the harmonic solve."""
+    from scipy import ndimage
+
+    n = int(m.sum())
+    if n <= MAX_HARMONIC_HOLE:
+        return m  # no hole can be too large
+    if n > MAX_HARMONIC_TOTAL:
+        large = m
+    else:
+        labels, count = ndimage.label(m)  # 4-connectivity: the coupling of the Laplacian
+        sizes = np.bincount(labels.ravel(), minlength=count + 1)
+        sizes[0] = 0
+        big = sizes > MAX_HARMONIC_HOLE
+        if not big.any():
+            return m
+        large = big[labels]
+    idx = ndimage.distance_transform_edt(m, return_distances=False, return_indices=True)
+    out[large] = out[idx[0][large], idx[1][large]]
+    return m & ~large

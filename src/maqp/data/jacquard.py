@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from maqp.data.base import GraspDataset
+from maqp.data.checks import check_rect_values
 from maqp.data.config import DataConfig
 from maqp.data.cornell import read_depth_tiff, read_rgb_png
 from maqp.data.inpaint import inpaint_missing, missing_depth_mask
@@ -44,7 +45,8 @@ def parse_jacquard_grasps(path: str | os.PathLike) -> tuple[np.ndarray, int]:
     """Read a Jacquard grasp file -> ``(rects (N,4,2) float64 (row, col), skipped)``.
 
     Raises:
-        DataError: unreadable file or a line that is not five ``;``-separated numbers (naming file and line).
+        DataError: unreadable file, a line that is not five ``;``-separated numbers, or a finite value beyond
+        :data:`maqp.data.checks.MAX_RECT_COORD` (naming file and line).
     """
     from maqp.grasp.rectangles import grasps_to_rects
 
@@ -55,7 +57,7 @@ def parse_jacquard_grasps(path: str | os.PathLike) -> tuple[np.ndarray, int]:
         raise DataError(f"grasp file not found: {p}") from None
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(f"cannot read grasp file {p}: {e}") from None
-    rows = []
+    rows, linenos = [], []
     for k, ln in enumerate(text.splitlines()):
         if not ln.strip():
             continue
@@ -67,9 +69,11 @@ def parse_jacquard_grasps(path: str | os.PathLike) -> tuple[np.ndarray, int]:
         if len(vals) != 5:
             raise DataError(f"grasp file {p}, line {k + 1}: expected 'x;y;theta_deg;opening;jaw', got {ln!r}")
         rows.append(vals)
+        linenos.append(k + 1)
     if not rows:
         return np.zeros((0, 4, 2), dtype=np.float64), 0
     a = np.array(rows, dtype=np.float64)
+    check_rect_values(a, linenos, p)  # 1e300 and the like: corrupt, not skipped
     ok = np.isfinite(a).all(axis=1)
     a = a[ok]
     x, y, theta, opening, jaw = a.T

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from maqp.data.base import GraspDataset
+from maqp.data.checks import read_pil_image
 from maqp.data.config import DataConfig
 from maqp.data.cornell import parse_cornell_rects, read_rgb_png
 from maqp.data.inpaint import inpaint_missing
@@ -52,19 +53,12 @@ OCID_LAYOUT = ("ROOT/data_split/{training_0,validation_0}.txt listing 'seq_rel_p
 
 
 def read_depth_png(path: str | os.PathLike, depth_scale: float = 0.001) -> np.ndarray:
-    """Read a 16-bit depth PNG -> float32 ``H×W`` metres (``value × depth_scale``; 0 stays 0 = missing)."""
-    from PIL import Image, UnidentifiedImageError
+    """Read a 16-bit depth PNG -> float32 ``H×W`` metres (``value × depth_scale``; 0 stays 0 = missing).
 
+    DataError naming the file if missing, corrupt, truncated or larger than
+    :data:`maqp.data.checks.MAX_IMAGE_PIXELS`."""
     p = Path(path)
-    if not p.is_file():
-        raise DataError(f"depth image not found: {p}")
-    try:
-        with Image.open(p) as im:
-            im.load()
-            mode = im.mode
-            arr = np.asarray(im)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
-        raise DataError(f"cannot read depth PNG {p} (corrupt or not an image): {e}") from None
+    arr, mode = read_pil_image(p, "depth PNG")
     if arr.ndim != 2 or mode not in ("I;16", "I;16B", "I;16L", "I"):
         raise DataError(f"depth PNG {p} has mode {mode!r} and shape {arr.shape}; expected a single-channel 16-bit "
                         f"depth image")

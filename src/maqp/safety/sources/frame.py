@@ -6,8 +6,9 @@ The contract with the pipeline loop
   (colour and depth of different sizes, a corrupt file, a frameset without a depth frame) is yielded as a Frame
   whose :attr:`Frame.error` is a message naming the file or the reason, with ``rgb`` and ``depth`` set to ``None``.
   The loop logs it and goes on with the next frame (``if not frame.ok: log(frame.error); continue``).
-* Depth is float32 metres with 0 = no reading. NaN, ±inf and negative values coming from any source are set to 0,
-  and their count is stored in ``frame.meta['invalid_depth']`` (always present, 0 for a clean frame).
+* Depth is float32 metres with 0 = no reading. NaN, ±inf, negative values and values above 10 km
+  (:data:`maqp.data.checks.MAX_DEPTH_M`: ``1e30`` is no reading) coming from any source are set to 0, and their count
+  is stored in ``frame.meta['invalid_depth']`` (always present, 0 for a clean frame).
 * ``frame.intrinsics`` is a :class:`maqp.data.camera.Intrinsics` describing exactly the ``H×W`` of the frame, or
   ``None`` — then ``frame.meta['intrinsics_missing'] = True`` and anything metric (3-D distances, deprojection) must
   be skipped by the caller. When intrinsics were defaulted (no file, no argument), ``meta['intrinsics_default']``
@@ -67,9 +68,13 @@ class Frame:
 
 
 def sanitize_depth(depth: np.ndarray) -> tuple[np.ndarray, int]:
-    """Depth ``(H, W)`` (any real dtype, metres) -> ``(float32 copy with NaN/±inf/negative set to 0, their count)``."""
-    d = np.array(depth, dtype=np.float32, copy=True, order="C")
-    bad = ~np.isfinite(d) | (d < 0)
+    """Depth ``(H, W)`` (any real dtype, metres) -> ``(float32 copy with NaN/±inf/negative/above
+    :data:`~maqp.data.checks.MAX_DEPTH_M` set to 0, their count)``."""
+    from maqp.data.checks import MAX_DEPTH_M
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = np.array(depth, dtype=np.float32, copy=True, order="C")
+        bad = ~np.isfinite(d) | (d < 0) | (d > MAX_DEPTH_M)
     n = int(np.count_nonzero(bad))
     if n:
         d[bad] = 0.0

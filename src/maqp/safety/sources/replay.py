@@ -15,7 +15,10 @@ A frame is a pair of files with the same stem and a colour / depth suffix:
 Frames are sorted naturally by stem (``2`` before ``10``). A colour file without a depth partner (or the reverse) is
 skipped with a :class:`UserWarning` listing the files; a folder with no pair at all raises
 :class:`~maqp.errors.DataError`. A pair that cannot be read (corrupt file) or whose colour and depth sizes differ is
-yielded as an error frame (``frame.error`` names the file), and the replay goes on.
+yielded as an error frame (``frame.error`` names the file), and the replay goes on. So is a depth file whose median
+valid reading, in metres, is above 20 m (it is in millimetres: fix ``depth_scale`` or the file), and an image larger
+than :data:`maqp.data.checks.MAX_IMAGE_PIXELS` (refused from its header). Readings above 10 km (``1e30``) are no
+readings: set to 0 and counted in ``meta['invalid_depth']`` (see :func:`~maqp.safety.sources.frame.sanitize_depth`).
 
 Intrinsics, first match wins: the ``intrinsics`` argument (an :class:`~maqp.data.camera.Intrinsics`, a dict, a path to
 a JSON file, ``'d435'`` or ``'none'``), else ``intrinsics.json`` in the folder, else the D435 defaults
@@ -39,6 +42,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from maqp.data.camera import Intrinsics
+from maqp.data.checks import MAX_DEPTH_M, MM_MEDIAN_M, read_npy_array, read_pil_image, read_tiff_array
 from maqp.errors import ConfigError, DataError
 from maqp.safety.sources.frame import BaseSource, Frame, error_frame, make_frame
 
@@ -146,43 +150,42 @@ def resolve_intrinsics(arg: Intrinsics | dict | str | Path | None, folder: Path 
 
 
 def _read_color(path: Path) -> np.ndarray:
-    from PIL import Image
-
-    with Image.open(path) as im:
-        im.load()
-        if im.mode not in ("RGB", "L", "RGBA", "P", "LA"):
-            raise DataError(f"colour image {str(path)!r} has mode {im.mode!r}; expected 8-bit RGB")
-        if im.mode != "RGB":
-            im = im.convert("RGB")
-        return np.asarray(im, dtype=np.uint8)
+    arr, _ = read_pil_image(path, "colour image", modes=("RGB", "L", "RGBA", "P", "LA"), convert="RGB")
+    return np.ascontiguousarray(arr, dtype=np.uint8)
 
 
 def _read_depth(path: Path, depth_scale: float) -> np.ndarray:
     ext = path.suffix.lower()
     if ext == ".png":
-        from PIL import Image
-
-        with Image.open(path) as im:
-            im.load()
-            if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
-                raise DataError(f"depth image {str(path)!r} has mode {im.mode!r}; expected a 16-bit (z16) PNG")
-            a = np.asarray(im)
+        a, mode = read_pil_image(path, "depth image")
+        if mode not in ("I;16", "I;16B", "I;16L", "I"):
+            raise DataError(f"depth image {str(path)!r} has mode {mode!r}; expected a 16-bit (z16) PNG")
     elif ext in (".tif", ".tiff"):
-        import tifffile
-
-        a = tifffile.imread(path)
+        a = read_tiff_array(path, "depth image")
     else:
-        a = np.load(path, allow_pickle=False)
+        a = read_npy_array(path, "depth image")
     a = np.asarray(a)
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
     if a.ndim != 2:
         raise DataError(f"depth image {str(path)!r} has shape {a.shape}; expected H×W")
     if np.issubdtype(a.dtype, np.integer):
-        return a.astype(np.float32) * np.float32(depth_scale)
-    if np.issubdtype(a.dtype, np.floating):
-        return a.astype(np.float32, copy=False)
-    raise DataError(f"depth image {str(path)!r} has dtype {a.dtype}; expected integer units or float metres")
+        d = a.astype(np.float32) * np.float32(depth_scale)
+    elif np.issubdtype(a.dtype, np.floating):
+        d = a.astype(np.float32, copy=False)
+    else:
+        raise DataError(f"depth image {str(path)!r} has dtype {a.dtype}; expected integer units or float metres")
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0) & (d <= MAX_DEPTH_M)
+    if valid.any():
+        v = d[valid]
+        med = float(np.median(v[:: max(1, v.size // 20_000)]))
+        if med > MM_MEDIAN_M:
+            unit = (f"pass --source-opt depth_scale=0.001 for millimetre units (now {depth_scale:g} m per unit)"
+                    if np.issubdtype(a.dtype, np.integer) else "float depth must be metres")
+            raise DataError(f"depth image {str(path)!r}: median valid depth {med:.4g} m (> {MM_MEDIAN_M:g} m) looks "
+                            f"like millimetres, not metres; {unit}")
+    return d
 
 
 class ReplaySource(BaseSource):
