@@ -190,3 +190,16 @@ def test_synthetic_dataset_with_num_scenes(tmp_path):
     assert conf["data"]["n_train"] == 9 and conf["data"]["n_val"] == 1 and s["steps"] == 2
     _err(["--arch", "ggcnn2", "--dataset", "synthetic", "--num-scenes", "1", "--out", str(tmp_path / "t"), *TINY],
          "1 image(s)", "too few")
+
+
+def test_unwritable_out_is_one_line(tiny_cornell, tmp_path):
+    """An --out that cannot be created (here: under a regular file, which fails even for root) is one line naming the
+    path, exit 1, no traceback."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    r = _run(["--arch", "grconvnet", "--channel-size", "4", "--dataset", "cornell", "--root", str(tiny_cornell),
+              "--epochs", "1", *TINY, "--out", str(blocker / "run")])
+    assert r.exit_code == 1, r.output
+    assert "Traceback" not in r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(blocker) in lines[0], r.output

@@ -265,3 +265,46 @@ def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(tmp_path
     s = train(_cfg(tmp_path / "k", epochs=1, resume=True), components=fake_components())
     train(_cfg(tmp_path / "ref", epochs=1), components=fake_components())
     assert s.start_step == 0 and _same_weights(_weights(tmp_path / "k"), _weights(tmp_path / "ref"))
+
+
+def test_resume_removes_leftovers_of_killed_saves(tmp_path):
+    """A kill during a save leaves a temporary file (0 bytes, or a partial tensor file) or a tensor file that
+    state.json never named; resuming (or --overwrite) removes them, and keeps the committed state and foreign files."""
+    out = tmp_path / "r"
+    train(_cfg(out, epochs=1), components=fake_components())
+    committed = json.loads((out / "resume" / "state.json").read_text())["tensors"]
+    debris = [out / ".last.safetensors.0123456789ab.tmp", out / ".metrics.csv.x1y2.tmp",
+              out / "resume" / ".step_00000009.safetensors.abcd.tmp", out / "resume" / "step_00000009.safetensors"]
+    for p in debris:
+        p.write_bytes(b"" if p.suffix == ".tmp" else b"x" * 1000)
+    (out / ".notes.tmp").write_text("mine")  # not a run file's temporary: kept
+    train(_cfg(out, epochs=2, resume=True), components=fake_components())
+    assert not any(p.exists() for p in debris)
+    assert (out / ".notes.tmp").read_text() == "mine"
+    now = json.loads((out / "resume" / "state.json").read_text())["tensors"]
+    assert sorted(p.name for p in (out / "resume").iterdir()) == sorted(["state.json", now])
+    assert now != committed
+    # --overwrite removes them too
+    (out / ".best.json.ffff.tmp").write_bytes(b"")
+    train(_cfg(out, epochs=1, overwrite=True), components=fake_components())
+    assert not (out / ".best.json.ffff.tmp").exists()
+
+
+def test_a_failed_save_leaves_no_temporary_file(tmp_path, monkeypatch):
+    """A write that fails (a full disk) removes its temporary file; the previous committed state stays."""
+    import maqp.train.state as st
+
+    out = tmp_path / "f"
+    train(_cfg(out, epochs=1), components=fake_components())
+    before = sorted(p.name for p in (out / "resume").iterdir())
+    real_fsync = os.fsync
+
+    def full_disk(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(st.os, "fsync", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        st.atomic_write_bytes(out / "resume" / "step_00000099.safetensors", b"x" * 10000)
+    monkeypatch.setattr(st.os, "fsync", real_fsync)
+    assert sorted(p.name for p in (out / "resume").iterdir()) == before
+    assert not list(out.rglob("*.tmp"))

@@ -10,13 +10,14 @@ from typing import Any, Optional
 
 import typer
 
-from maqp.cli._common import MaqpError, fail, print_json
+from maqp.cli._common import MaqpError, fail, fail_os, print_json, with_one_line_warnings
 
 _HELP = (
     "Train a grasp network. Paper defaults: Adam lr 1e-3, batch 8, 50 epochs x 1000 steps, random rotate/zoom, "
     "sum of four smooth-L1 losses, seeded 90/10 split, validation O-ACC every epoch.\n\n"
     "Writes config.json, metrics.csv, tb/ (TensorBoard), last/best.safetensors (+ .json sidecars) and resume/ "
-    "into --out.\n\n"
+    "into --out (every file through a same-folder temporary file, fsync and rename; leftovers of a killed save are "
+    "removed when the run is resumed or overwritten). An unwritable or full --out is a one-line error, exit 1.\n\n"
     "--resume continues a stopped or killed run bit-exactly: only --out is needed, other options must match the "
     "saved run except --epochs, --device, --num-workers, --checkpoint-every, --val-batch-size and --quiet.\n\n"
     "Several processes / GPUs / nodes: torchrun --nproc_per_node=N -m maqp.train --arch ... --out ... "
@@ -114,6 +115,7 @@ def run_train(**opts: Any) -> dict[str, Any]:
 
 def register(app: typer.Typer) -> None:
     @app.command("train", help=_HELP)
+    @with_one_line_warnings
     def train_cmd(
         out: Path = typer.Option(..., "--out", "-o", help="Output folder of the run."),
         arch: Optional[str] = typer.Option(None, "--arch", "-a",
@@ -178,6 +180,8 @@ def register(app: typer.Typer) -> None:
             )
         except MaqpError as e:
             fail(str(e))
+        except OSError as e:  # an unwritable or full --out: one line naming the path, exit 1
+            fail_os(e)
         if os.environ.get("RANK", "0") == "0":
             print_json(summary)
 

@@ -296,6 +296,29 @@ def _clear_run(out: Path) -> None:
             shutil.rmtree(p)
         elif p.exists() or p.is_symlink():
             p.unlink()
+    _remove_debris(out, None)
+
+
+def _is_tmp_of_run_file(p: Path) -> bool:
+    """``.NAME.<random>.tmp`` of a run file NAME: what an interrupted atomic save leaves (weights, state, logs)."""
+    n = p.name
+    return n.startswith(".") and n.endswith(".tmp") and any(n.startswith(f".{f}.") for f in RUN_FILES)
+
+
+def _remove_debris(out: Path, committed: str | None) -> list[Path]:
+    """Remove what killed saves leave in a run folder: temporary files of the run files, and in ``resume/`` every
+    temporary file and every tensor file other than the ``committed`` one (named by ``state.json``; None: all of
+    them, as no state was committed). Returns the removed paths."""
+    removed: list[Path] = []
+    if out.is_dir():
+        removed += [p for p in out.iterdir() if p.is_file() and _is_tmp_of_run_file(p)]
+    folder = out / "resume"
+    if folder.is_dir():
+        removed += [p for p in folder.glob(".*.tmp") if p.is_file()]
+        removed += [p for p in folder.glob("step_*.safetensors") if p.is_file() and p.name != committed]
+    for p in removed:
+        p.unlink(missing_ok=True)
+    return removed
 
 
 def _load_init(model: nn.Module, cfg: TrainConfig) -> str:
@@ -456,6 +479,11 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
     if ctx.is_main:
         if cfg.overwrite:
             _clear_run(out)
+        elif saved is not None:  # resuming: leftovers of a killed save (e.g. a tensor file never committed)
+            debris = _remove_debris(out, str(state[0].get("tensors")) if state is not None else None)
+            if debris:
+                log(f"removed {len(debris)} leftover file(s) of an interrupted save: "
+                    f"{', '.join(p.name for p in debris[:4])}")
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "config.json", json.dumps(
             {"format": CONFIG_FORMAT, "created": _now(), "config": cfg.to_dict(), "data": comps.data_info},
