@@ -217,8 +217,10 @@ class GraspDataset(torch.utils.data.Dataset):
         :class:`DataError` naming the depth file under ``DataConfig.strict_depth``; otherwise it is used, recorded
         in ``self.depth_warnings`` (``{item id: message}``; a :class:`maqp.data.checks.DepthUnitsWarning` is issued
         for the first one), and the absurd readings are treated as missing. A rectangle corner more than one image
-        size outside the image is a DataError naming the rectangle file. Returns a dict: ``'x'`` float32 tensor ``C×S×S`` (depth first), ``'pos'``,
-        ``'cos'``, ``'sin'``, ``'width'`` float32 ``1×S×S``, ``'rects'`` float64 ``(N,4,2)`` in sample coordinates, ``'index'`` int, ``'rot'`` and
+        size outside the image is a DataError naming the rectangle file.
+
+        Returns a dict: ``'x'`` float32 tensor ``C×S×S`` (depth first), ``'pos'``, ``'cos'``, ``'sin'``, ``'width'``
+        float32 ``1×S×S``, ``'rects'`` float64 ``(N,4,2)`` in sample coordinates, ``'index'`` int, ``'rot'`` and
         ``'zoom'`` floats, and ``'hand_mask'`` bool ``1×S×S`` when the item has a hand mask. ``exact=True`` runs
         every skimage step as the reference does, even identities (for tests).
         """
