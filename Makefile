@@ -6,7 +6,7 @@ SHARED ?= $(abspath ../shared)
 # Optional extras installed by `make setup` (CI adds realsense so the SDK playback tests run).
 EXTRAS ?= dev,tensorboard
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test soak bench clean
 
 $(BIN)/maqp: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,12 @@ demo: setup
 
 test: setup
 	MAQP_SHARED=$${MAQP_SHARED:-$(SHARED)} $(BIN)/python -m pytest -q
+
+# Long safety checks, run locally (not in CI): 10,000 random cases of the hand-invariant property test and a long
+# stream soak (resident memory, p50/p99 latency).
+soak: setup
+	MAQP_INVARIANT_EXAMPLES=$${MAQP_INVARIANT_EXAMPLES:-10000} MAQP_SOAK_FRAMES=$${MAQP_SOAK_FRAMES:-10000} \
+	  $(BIN)/python -m pytest -q -p no:cacheprovider tests/safety/test_hand_invariant.py tests/safety/test_soak.py
 
 bench: setup
 	$(BIN)/python benchmarks/bench_models.py

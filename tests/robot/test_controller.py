@@ -176,3 +176,25 @@ def test_bad_run_arguments() -> None:
         ctrl.run(0.0)
     with pytest.raises(ConfigError):
         ClosedLoopController(FakeRobot(), "not a detector")
+
+
+def test_controller_never_servos_to_or_grasps_a_detection_on_the_hand() -> None:
+    """The hand invariant at the controller: a detector that returns a grasp on the hand mask (a buggy or foreign
+    detector; SafeGraspPipeline never does) is treated as no detection — zero velocity, no grasp."""
+    robot = FakeRobot(tcp=(0.05, -0.02, 0.2), object_pos=(0.05, -0.02, 0.03))
+    det = FakeDetector(robot.object_pos.copy(), hand=lambda f: np.ones((48, 64), bool))  # the hand is everywhere
+    ctrl = ClosedLoopController(robot, det, ControllerConfig(pregrasp_height_m=0.15))
+    res = ctrl.run(5.0)
+    assert res.reason == "timeout" and not res.outcomes
+    assert {s.status for s in res.steps} == {"grasp_on_hand"}
+    assert all(np.all(c == 0) for c in robot.commands)
+    # the unprotected baseline is exempt (DRD measures it grasping the hand)
+    from maqp.robot.controller import grasp_touches_hand
+
+    r = det(robot.get_frame())
+    assert grasp_touches_hand(r, r.grasp) == "grasp_on_hand"
+    r.protection = "none"
+    assert grasp_touches_hand(r, r.grasp) is None
+    r.protection = "zero"
+    r.grasp.row = 99
+    assert grasp_touches_hand(r, r.grasp) == "grasp_outside_frame"

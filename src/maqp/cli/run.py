@@ -319,6 +319,9 @@ def register(app: typer.Typer) -> None:
                                                     help="Reject grasps closer than this to the hand in 3-D "
                                                          "(metres; not in the paper; use with --num-grasps > 1)."),
         dilate: int = typer.Option(1, "--dilate", min=0, help="Hand-mask dilation (px) for the zeroing."),
+        hand_check: str = typer.Option("center", "--hand-check",
+                                       help="Final frame-resolution hand check: center (the grasp centre must be off "
+                                            "the dilated hand) | rectangle (the whole gripper rectangle)."),
         iterations: int = typer.Option(1, "--glmbs-iterations", min=0, help="GLMBS iterations N_i."),
         width_decode: str = typer.Option("reference", "--width-decode", help="reference (×150) | consistent."),
         inpaint: bool = typer.Option(True, "--inpaint/--no-inpaint", help="Fill depth holes before normalising."),
@@ -372,7 +375,7 @@ def register(app: typer.Typer) -> None:
             cfg = SafeGraspConfig(
                 protection=protection, glmbs=GLMBSConfig(iterations=iterations), dilate_px=dilate, crop=crop,
                 depth_range_m=_pair(depth_range, "--depth-range"), grasp_threshold=threshold,
-                num_grasps=num_grasps, clearance_m=clearance_m, width_decode=width_decode,
+                num_grasps=num_grasps, hand_check=hand_check, clearance_m=clearance_m, width_decode=width_decode,
                 segmentation_deadline_s=None if deadline_ms is None else deadline_ms / 1000.0,
                 inpaint_depth=inpaint, channels_last=channels_last, autocast=autocast)
             if device.startswith("cuda") and not torch.cuda.is_available():

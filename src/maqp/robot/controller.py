@@ -16,7 +16,8 @@ Each control cycle (:meth:`ClosedLoopController.step`):
    servoed too (proportional, limited); by default, as in the reference (whose angular limits are 0), the yaw is
    aligned only during the final grasp — a network's angle is much noisier than its position, and chasing it
    keeps the loop from settling;
-5. no grasp in the frame (or no depth / no intrinsics): zero velocity;
+5. no grasp in the frame (or no depth / no intrinsics, or — the hand invariant, re-checked here for any detector —
+   a protected detection whose grasp pixel lies on the frame's dilated hand mask): zero velocity;
 6. when the errors stay within millimetre tolerances (not the reference's 300 mm) for ``settle_frames`` frames:
    **stop and grasp**.
 
@@ -45,7 +46,8 @@ from maqp.robot.transforms import invert_pose, opening_direction_camera, tool_ya
 from maqp.safety.sources.frame import Frame
 
 __all__ = ["ControllerConfig", "ClosedLoopController", "ControlStep", "GraspOutcome", "RunResult",
-           "MovingAverage", "Detector", "pipeline_detector", "hand_distance_m", "proportional_velocity"]
+           "MovingAverage", "Detector", "pipeline_detector", "hand_distance_m", "proportional_velocity",
+           "grasp_touches_hand"]
 
 #: a detector maps a frame to a ``SafeGraspResult``-like object (``ok``, ``status``, ``grasp``, ``hand_mask``)
 Detector = Callable[[Frame], Any]
@@ -254,6 +256,26 @@ def pipeline_detector(pipeline: Callable[..., Any]) -> Detector:
     return detect
 
 
+def grasp_touches_hand(res: Any, grasp: Any) -> str | None:
+    """The hand invariant at the controller: ``'grasp_on_hand'`` when a protected detection's grasp pixel lies on
+    the frame's suppression mask (``res.suppress_mask``: the hand dilated by the pipeline's margin; else
+    ``res.hand_mask``), ``'grasp_outside_frame'`` when it is outside the mask's frame, None when it is safe.
+
+    :class:`maqp.safety.pipeline.SafeGraspPipeline` never returns such a grasp; the check guards the loop against any
+    other detector. The unprotected baseline (``res.protection == 'none'``) is exempt: it is what DRD measures."""
+    if getattr(res, "protection", None) == "none":
+        return None
+    mask = getattr(res, "suppress_mask", None)
+    if mask is None:
+        mask = getattr(res, "hand_mask", None)
+    if mask is None:
+        return None
+    r, c = int(grasp.row), int(grasp.col)
+    if not (0 <= r < mask.shape[0] and 0 <= c < mask.shape[1]):
+        return "grasp_outside_frame"
+    return "grasp_on_hand" if bool(mask[r, c]) else None
+
+
 def proportional_velocity(error: np.ndarray, cfg: ControllerConfig) -> np.ndarray:
     """``(dx, dy, dz, dyaw)`` error → (6,) base twist: ``clip(K·e, ±v_max)`` with the xy limit on the vector norm,
     the descent scaled by ``max(0, 1 − |e_xy| / approach_cone_m)``, and wz about base z (wx = wy = 0)."""
@@ -333,6 +355,11 @@ class ClosedLoopController:
         hand = getattr(res, "hand_mask", None)
         step.hand_px = 0 if hand is None else int(np.count_nonzero(hand))
         g = res.grasp if res.ok else None
+        if g is not None:
+            why = grasp_touches_hand(res, g)
+            if why is not None:  # the hand invariant, re-checked here: never servo to or grasp it
+                step.status = why
+                g = None
         meas: np.ndarray | None = None
         if g is not None:
             step.grasp_px = (int(g.row), int(g.col))

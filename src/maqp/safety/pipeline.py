@@ -85,6 +85,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -106,6 +107,7 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "PROTECTIONS",
     "CROPS",
+    "HAND_CHECKS",
     "STAGES",
     "SafeGraspConfig",
     "Grasp3D",
@@ -114,10 +116,13 @@ __all__ = [
     "CropGeometry",
     "crop_geometry",
     "validate_hand_mask",
+    "frame_margin_px",
 ]
 
 PROTECTIONS: tuple[str, ...] = ("maqp", "patch", "zero", "none")
 CROPS: tuple[str, ...] = ("center", "resize")
+#: the final frame-resolution hand check (``SafeGraspConfig.hand_check``)
+HAND_CHECKS: tuple[str, ...] = ("center", "rectangle")
 AUTOCASTS: tuple[str, ...] = ("bf16", "fp16")
 #: the timing keys of :attr:`SafeGraspResult.timings` (a stage that did not run is absent)
 STAGES: tuple[str, ...] = ("validate", "segment", "preprocess", "forward_clean", "patch", "adapt", "forward",
@@ -145,6 +150,12 @@ class SafeGraspConfig:
         grasp_threshold, min_distance: ``peak_local_max`` settings of the robot (reference: 0.1 and 1).
         num_grasps: number of peaks considered, best first; the first one inside the depth range is chosen
             (1 = the reference: the top peak or nothing).
+        hand_check: the final, frame-resolution hand check (it runs after every other stage, whatever the crop
+            mode or scale): ``'center'`` rejects a candidate whose centre lies on the hand mask of the FRAME dilated
+            by the margin (``dilate_px`` network pixels, i.e. ``ceil(dilate_px · side / S)`` frame pixels);
+            ``'rectangle'`` also rejects one whose gripper rectangle (opening × jaw, in frame pixels) touches it.
+            A rejected candidate is skipped and the next peak tried; with none left the status is
+            ``'grasp_on_hand'``. Not applied with ``protection='none'`` (the unprotected baseline).
         clearance_m: optional safety clearance (metres, not in the paper; spec A16's "radius extension"): a
             candidate whose centre lies closer than this to any hand pixel of the frame, in 3-D (frame depth +
             intrinsics, :func:`maqp.data.camera.distance_to_mask_m`), is rejected (``'near_hand'``) and the next
@@ -177,6 +188,7 @@ class SafeGraspConfig:
     grasp_threshold: float = 0.1
     min_distance: int = 1
     num_grasps: int = 1
+    hand_check: str = "center"
     clearance_m: float | None = None
     postprocess: PostProcessConfig = field(default_factory=PostProcessConfig)
     width_decode: str = "reference"
@@ -213,8 +225,14 @@ class SafeGraspConfig:
         if not (math.isfinite(lo) and lo >= 0 and hi > lo):
             raise ConfigError(f"SafeGraspConfig.depth_range_m must satisfy 0 <= lo < hi, got {self.depth_range_m!r}")
         self.depth_range_m = (lo, hi)
-        if not math.isfinite(float(self.grasp_threshold)):
-            raise ConfigError(f"SafeGraspConfig.grasp_threshold must be finite, got {self.grasp_threshold!r}")
+        thr = self.grasp_threshold
+        thr_f = float(thr) if isinstance(thr, numbers.Real) and not isinstance(thr, bool) else float("nan")
+        if not (math.isfinite(thr_f) and thr_f >= 0):
+            raise ConfigError(f"SafeGraspConfig.grasp_threshold must be a finite number >= 0, got {thr!r} (a negative "
+                              "threshold lets the zeroed hand, q = 0, beat the quality elsewhere)")
+        self.grasp_threshold = thr_f
+        if self.hand_check not in HAND_CHECKS:
+            raise ConfigError(f"SafeGraspConfig.hand_check={self.hand_check!r} is not one of {', '.join(HAND_CHECKS)}")
         if isinstance(self.min_distance, bool) or int(self.min_distance) != self.min_distance or self.min_distance < 1:
             raise ConfigError(f"SafeGraspConfig.min_distance must be an integer >= 1, got {self.min_distance!r}")
         if isinstance(self.num_grasps, bool) or int(self.num_grasps) != self.num_grasps or self.num_grasps < 1:
@@ -340,8 +358,9 @@ class SafeGraspResult:
 
     Maps are numpy: ``q_clean`` / ``q_protected`` S×S float32 (smoothed quality of the clean prediction and of the
     protected one, after zeroing), ``hand_mask`` H×W bool (frame resolution, as segmented), ``hand_mask_crop`` S×S
-    bool (the mask on the network input, used for the patch and GLMBS), ``suppress_mask_crop`` S×S bool (dilated,
-    used for zeroing). Each is None when the pipeline stopped before computing it. ``timings`` in seconds per stage
+    bool (the mask on the network input, used for the patch and GLMBS; any-pixel downsampled), ``suppress_mask_crop``
+    S×S bool (dilated, used for zeroing), ``suppress_mask`` H×W bool (the frame's hand mask dilated by the margin in
+    frame pixels: the final hand check). Each is None when the pipeline stopped before computing it. ``timings`` in seconds per stage
     (:data:`STAGES`; absent = did not run).
     """
 
@@ -353,6 +372,7 @@ class SafeGraspResult:
     hand_mask: np.ndarray | None = None
     hand_mask_crop: np.ndarray | None = None
     suppress_mask_crop: np.ndarray | None = None
+    suppress_mask: np.ndarray | None = None
     rho: float | None = None
     geometry: CropGeometry | None = None
     crop_intrinsics: Intrinsics | None = None
@@ -419,6 +439,10 @@ def validate_hand_mask(mask: Any, frame_shape: tuple[int, int]) -> np.ndarray:
     """
     if not isinstance(mask, np.ndarray):
         raise DataError(f"the segmenter returned {type(mask).__name__}, not a numpy H×W mask")
+    if isinstance(mask, (np.ma.MaskedArray, np.matrix)):
+        # a masked pixel is "unknown", not "no hand": never let it through as background
+        raise DataError(f"the segmenter returned a {type(mask).__name__}; return a plain bool array (for a masked "
+                        "array, decide what its masked pixels are, e.g. mask.filled(True))")
     if mask.shape != tuple(frame_shape):
         raise DataError(f"the segmenter returned a mask of shape {mask.shape}, the frame is {tuple(frame_shape)}")
     if mask.dtype == np.bool_:
@@ -454,6 +478,19 @@ def _check_frame(rgb: Any, depth: Any) -> str | None:
         return (f"size mismatch: rgb {rgb.shape[1]}x{rgb.shape[0]} vs depth {depth.shape[1]}x{depth.shape[0]} "
                 "(align the depth to the colour frame)")
     return None
+
+
+def frame_margin_px(dilate_px: int, geo: "CropGeometry") -> int:
+    """The suppression margin in FRAME pixels: ``dilate_px`` network pixels times the crop's scale, rounded up."""
+    return int(math.ceil(dilate_px * geo.scale - 1e-9)) if dilate_px > 0 else 0
+
+
+def _dilate_np(mask: np.ndarray, r: int) -> np.ndarray:
+    """Square ``(2r+1)²`` dilation of a bool H×W mask (outside the image is not hand)."""
+    if r <= 0 or not mask.any():
+        return mask
+    t = torch.from_numpy(np.ascontiguousarray(mask)).to(torch.float32)[None, None]
+    return (F.max_pool2d(t, kernel_size=2 * r + 1, stride=1, padding=r)[0, 0] > 0.5).numpy()
 
 
 def _dilate(mask: torch.Tensor, r: int) -> torch.Tensor:
@@ -681,14 +718,17 @@ class SafeGraspPipeline:
         self._sync()
         T["preprocess"] = time.perf_counter() - t
         hand_px = int(np.count_nonzero(hand))
-        has_hand = bool(m_crop.any())
+        has_hand = bool(m_crop.any())  # the hand itself reaches the crop: patch + GLMBS
+        near_crop = bool(m_sup.any())  # the hand or its margin reaches the crop: zeroing
         if self.segmenter is None:
             flags["no_segmenter"] = True
         elif hand_px == 0:
             flags["no_hand"] = True
         elif not has_hand:
             flags["hand_outside_crop"] = True
-        if cfg.protection != "none" and has_hand:
+            if near_crop:
+                flags["hand_margin_in_crop"] = True
+        if cfg.protection != "none" and near_crop:
             frac = float(m_sup.float().mean())
             flags["hand_fraction_crop"] = frac
             if frac >= cfg.max_hand_fraction:
@@ -733,7 +773,7 @@ class SafeGraspPipeline:
 
         # -------------------------------------------------------------- zeroing + post-processing
         t = time.perf_counter()
-        zero = cfg.protection != "none" and has_hand
+        zero = cfg.protection != "none" and near_crop
         pos_p = prot[0].masked_fill(m_sup, 0.0) if zero else prot[0]
         heads = [pos_p, prot[1], prot[2], prot[3]]
         if clean is not None:  # one batched post-processing call: [clean, protected]
@@ -747,10 +787,13 @@ class SafeGraspPipeline:
         res.hand_mask_crop = m_crop[0, 0].cpu().numpy()
         res.suppress_mask_crop = sup_np
         # angle and width from the PROTECTED prediction (spec §7 item 13)
+        guard = cfg.protection != "none" and hand_px > 0  # the final frame-resolution hand check applies
+        # with the check on, rejected candidates must not use up num_grasps: ask for every peak
         found = detect_grasps(q_prot, ang[-1], wid[-1], min_distance=cfg.min_distance,
-                              threshold=float(cfg.grasp_threshold), num_peaks=cfg.num_grasps)
-        near = hand if (cfg.clearance_m is not None and cfg.protection != "none" and hand_px) else None
-        self._choose(res, found, d, depth_crop_filled, geo, intr, sup_np, near)
+                              threshold=float(cfg.grasp_threshold), num_peaks=np.inf if guard else cfg.num_grasps)
+        near = hand if (cfg.clearance_m is not None and guard) else None
+        self._choose(res, found, d, depth_crop_filled, geo, intr, res.suppress_mask if hand_px else None,
+                     near, guard)
         T["postprocess"] = time.perf_counter() - t
 
     # ------------------------------------------------------------------------------------------------ stages
@@ -760,7 +803,7 @@ class SafeGraspPipeline:
         hand mask 1×1×S×S bool, dilated mask 1×1×S×S bool)``; x None after ``res.fail``."""
         from maqp.data.inpaint import inpaint_missing
         from maqp.data.pipeline import normalise_depth, normalise_rgb, resize_image
-        from maqp.safety.segmentation import resize_nearest
+        from maqp.safety.segmentation import resize_mask_any, resize_nearest
 
         cfg = self.config
         s, side, top, left = geo.size, geo.side, geo.top, geo.left
@@ -798,22 +841,20 @@ class SafeGraspPipeline:
             dref_np[holes_s] = np.nan
         dref = torch.from_numpy(dref_np)[None, None].to(self.device)
 
-        # hand mask on the network input: undilated (patch, GLMBS) and dilated (zeroing)
+        # hand masks: the frame's, dilated by the margin in frame pixels (the final check), and on the network
+        # input undilated (patch, GLMBS) and dilated (zeroing). Downsampling is any-pixel (conservative), and the
+        # dilation runs on the frame, so hand pixels just outside the crop count too.
+        sup_frame = _dilate_np(hand, frame_margin_px(r, geo))
+        hand_win = hand[top:top + side, left:left + side]
+        sup_win = sup_frame[top:top + side, left:left + side]
         if side == s:
-            m = torch.from_numpy(np.ascontiguousarray(hand[top:top + s, left:left + s]))[None, None]
-            if r > 0:  # dilate in a window with an r-px margin, so hand pixels just outside the crop count too
-                h, w = hand.shape
-                win = np.zeros((s + 2 * r, s + 2 * r), dtype=bool)
-                r0, r1 = max(top - r, 0), min(top + s + r, h)
-                c0, c1 = max(left - r, 0), min(left + s + r, w)
-                win[r0 - (top - r):r1 - (top - r), c0 - (left - r):c1 - (left - r)] = hand[r0:r1, c0:c1]
-                sup = F.max_pool2d(torch.from_numpy(win)[None, None].float(), 2 * r + 1, stride=1) > 0.5
-            else:
-                sup = m
+            m_np, sup_np = hand_win, sup_win
         else:
-            m = torch.from_numpy(np.ascontiguousarray(resize_nearest(hand[top:top + side, left:left + side],
-                                                                     (s, s))))[None, None]
-            sup = _dilate(m, r)
+            m_np = resize_mask_any(hand_win, (s, s))
+            sup_np = resize_mask_any(sup_win, (s, s)) | _dilate_np(m_np, r)
+        res.suppress_mask = sup_frame
+        m = torch.from_numpy(np.ascontiguousarray(m_np))[None, None]
+        sup = torch.from_numpy(np.ascontiguousarray(sup_np))[None, None]
         return x, filled, dref, m.to(self.device), sup.to(self.device)
 
     def _insert(self, x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
@@ -823,9 +864,14 @@ class SafeGraspPipeline:
         return insert_patch_through_mask(x, self.patch, m, modalities=self.modalities).detach()
 
     def _choose(self, res: SafeGraspResult, found: Any, d: np.ndarray, filled: np.ndarray | None,
-                geo: CropGeometry, intr: Intrinsics | None, sup: np.ndarray, near: np.ndarray | None = None) -> None:
-        """Pick the first candidate peak whose depth lies in the range (and, with ``near`` = the frame's hand mask
-        and ``clearance_m``, at least that far from the hand in 3-D); set ``res.grasp`` or a failure status."""
+                geo: CropGeometry, intr: Intrinsics | None, sup_frame: np.ndarray | None,
+                near: np.ndarray | None = None, guard: bool = False) -> None:
+        """Pick the first candidate peak (best first) that passes, in order: the frame-resolution hand check
+        (``guard``: centre — or rectangle — off ``sup_frame``, the frame's hand mask dilated by the margin), the
+        depth range and (with ``near`` = the frame's hand mask and ``clearance_m``) the 3-D clearance. At most
+        ``num_grasps`` candidates that pass the hand check are considered. Sets ``res.grasp`` or a failure status.
+        Without ``guard`` (``protection='none'``) ``flags['grasp_on_hand']`` records whether the grasp touches the
+        dilated hand."""
         cfg = self.config
         lo, hi = cfg.depth_range_m
         h, w = d.shape
@@ -836,6 +882,8 @@ class SafeGraspPipeline:
         fr, fc = geo.to_frame(found.centers[:, 0], found.centers[:, 1])
         fr = np.clip(np.rint(fr).astype(np.int64), 0, h - 1)
         fc = np.clip(np.rint(fc).astype(np.int64), 0, w - 1)
+        widths = np.asarray(found.lengths, np.float64) * geo.scale
+        on_hand = np.zeros(k, dtype=bool) if sup_frame is None else sup_frame[fr, fc]
         hand_dist: np.ndarray | None = None
         if near is not None:
             if intr is None:
@@ -845,8 +893,26 @@ class SafeGraspPipeline:
 
             hand_dist = distance_to_mask_m(np.stack([fr, fc], 1), near, d, intr)
         reasons: list[str] = []
+        n_on_hand = considered = 0
         for i in range(k):
             cr, cc = int(found.centers[i, 0]), int(found.centers[i, 1])
+            if guard:
+                why = None
+                if on_hand[i]:
+                    why = "on_hand"
+                elif cfg.hand_check == "rectangle" and sup_frame is not None and _rect_touches(
+                        sup_frame, fr[i], fc[i], float(found.angles[i]), widths[i]):
+                    why = "rectangle_on_hand"
+                if why is not None:
+                    n_on_hand += 1
+                    reasons.append(why)
+                    if n_on_hand <= _MAX_RECORDED_REJECTIONS:
+                        res.candidates.append({"crop_row": cr, "crop_col": cc, "quality": float(found.quality[i]),
+                                               "rejected": why})
+                    continue
+                if considered >= cfg.num_grasps:
+                    break
+            considered += 1
             z = float(d[fr[i], fc[i]])
             src = "measured"
             if not z > 0:
@@ -869,20 +935,45 @@ class SafeGraspPipeline:
             if "rejected" in cand:
                 reasons.append(cand["rejected"])
                 continue
-            width_px = float(found.lengths[i]) * geo.scale
+            width_px = float(widths[i])
             point = width_m = None
             if intr is not None:
                 point = intr.deproject(np.array([fr[i]]), np.array([fc[i]]), np.array([z]))[0]
                 width_m = width_px * z / float(intr.fx)
-            if cfg.protection == "none":
-                res.flags["grasp_on_hand"] = bool(sup[cr, cc])
+            if not guard:
+                res.flags["grasp_on_hand"] = bool(on_hand[i])
             res.grasp = Grasp3D(row=int(fr[i]), col=int(fc[i]), crop_row=cr, crop_col=cc,
                                 angle=float(found.angles[i]), width_px=width_px, jaw_px=width_px / 2.0,
                                 quality=float(found.quality[i]), depth_m=z, depth_source=src, point_m=point,
                                 width_m=width_m)
             res.status = "ok"
+            if n_on_hand:
+                res.flags["rejected_on_hand"] = n_on_hand
             return
+        if n_on_hand:
+            res.flags["rejected_on_hand"] = n_on_hand
         if "near_hand" in reasons:
             res.fail("grasp_near_hand")
-            return
-        res.fail("grasp_out_of_depth_range" if "out_of_depth_range" in reasons else "grasp_no_depth")
+        elif "out_of_depth_range" in reasons:
+            res.fail("grasp_out_of_depth_range")
+        elif "no_depth" in reasons:
+            res.fail("grasp_no_depth")
+        else:
+            res.fail("grasp_on_hand")
+
+
+#: candidate records kept for grasps rejected by the hand check (their count is ``flags['rejected_on_hand']``)
+_MAX_RECORDED_REJECTIONS = 16
+
+
+def _rect_touches(mask: np.ndarray, row: int, col: int, angle: float, width_px: float) -> bool:
+    """Whether the gripper rectangle (opening ``width_px`` along ``angle``, jaw ``width_px / 2``) centred at
+    (row, col) covers any True pixel of the H×W ``mask`` (frame coordinates; the polygon is rasterised)."""
+    from skimage.draw import polygon
+
+    rect = grasps_to_rects(np.array([[row, col]], dtype=np.float64), np.array([angle]), np.array([width_px]),
+                           np.array([width_px / 2.0]))[0]
+    rr, cc = polygon(rect[:, 0], rect[:, 1], shape=mask.shape)
+    if mask[int(row), int(col)]:
+        return True
+    return bool(rr.size and mask[rr, cc].any())

@@ -26,6 +26,7 @@ from maqp.safety.segmentation.base import (
     fill_holes,
     mask_iou,
     remove_small_components,
+    resize_mask_any,
     resize_nearest,
     validate_frame,
 )
@@ -41,6 +42,7 @@ __all__ = [
     "SegmentationDependencyError",
     "SegmentationPostprocess",
     "validate_frame",
+    "resize_mask_any",
     "resize_nearest",
     "fill_holes",
     "remove_small_components",

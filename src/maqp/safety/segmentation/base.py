@@ -39,6 +39,7 @@ __all__ = [
     "HandSegmenter",
     "validate_frame",
     "resize_nearest",
+    "resize_mask_any",
     "fill_holes",
     "remove_small_components",
     "dilate_disk",
@@ -150,13 +151,13 @@ class SegmentationPostprocess:
             f"{backend}: backend output has dtype {raw.dtype}; expected bool, integer labels or float probabilities")
 
     def apply(self, raw: Any, frame_shape: tuple[int, int], backend: str = "segmenter") -> np.ndarray:
-        """Full post-processing: :meth:`to_mask`, nearest resize to ``frame_shape``, fill holes, min-area, dilation.
+        """Full post-processing: :meth:`to_mask`, any-pixel resize to ``frame_shape``, fill holes, min-area, dilation.
 
         Returns:
             C-contiguous ``bool`` array of shape ``frame_shape``.
         """
         mask = self.to_mask(raw, frame_shape, backend)
-        mask = resize_nearest(mask, frame_shape)
+        mask = resize_mask_any(mask, frame_shape)  # conservative: no thin part is lost when downsampling
         if self.fill_holes:
             mask = fill_holes(mask)
         min_area = max(int(self.min_area_px), int(np.ceil(self.min_area_fraction * frame_shape[0] * frame_shape[1])))
@@ -191,6 +192,34 @@ def resize_nearest(arr: np.ndarray, shape: Sequence[int]) -> np.ndarray:
     rows = np.minimum(((np.arange(H) + 0.5) * (h / H)).astype(np.int64), h - 1)
     cols = np.minimum(((np.arange(W) + 0.5) * (w / W)).astype(np.int64), w - 1)
     return np.take(np.take(arr, rows, axis=0), cols, axis=1)
+
+
+def resize_mask_any(mask: np.ndarray, shape: Sequence[int]) -> np.ndarray:
+    """Conservative resize of a bool mask to ``shape = (H, W)``: an output pixel is True when ANY input pixel of its
+    footprint is (adaptive max-pool; the bins ``[floor(i·h/H), ceil((i+1)·h/H))`` cover the footprint).
+
+    Nearest (or bilinear + threshold) downsampling drops parts thinner than the step — a 1-px finger vanishes at
+    scale 2 — which a safety mask must never do. For integer upsampling factors this equals nearest.
+
+    Args:
+        mask: ``h×w`` array (non-zero = True).
+        shape: target ``(H, W)``.
+    Returns:
+        ``H×W`` bool array (a copy).
+    """
+    import torch
+    import torch.nn.functional as F
+
+    m = np.asarray(mask).astype(bool, copy=False)
+    if m.ndim != 2:
+        raise SegmentationError(f"resize_mask_any: expected an h×w mask, got shape {m.shape}")
+    H, W = int(shape[0]), int(shape[1])
+    if m.shape == (H, W):
+        return m.copy()
+    if not m.any():
+        return np.zeros((H, W), dtype=bool)
+    t = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]
+    return (F.adaptive_max_pool2d(t, (H, W))[0, 0] > 0.5).numpy()
 
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
