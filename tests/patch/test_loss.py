@@ -104,3 +104,71 @@ def test_soft_qacc_surrogate_term() -> None:
     assert float(l1 - l0) == pytest.approx(2.0 * float(want), abs=1e-6)
     with pytest.raises(ConfigError):
         AQPLossConfig(soft_tau=0.0)
+
+
+def _band_example() -> tuple[torch.Tensor, torch.Tensor]:
+    """An 12×12 map: mask at [5:7, 5:7]; a 0.8 peak right next to it (in a 2-px band), a 0.5 peak far away."""
+    q = torch.zeros(1, 1, 12, 12)
+    q[0, 0, 5, 7] = 0.8  # 1 px from the mask (Chebyshev)
+    q[0, 0, 0, 11] = 0.5  # far
+    m = torch.zeros(1, 1, 12, 12)
+    m[0, 0, 5:7, 5:7] = 1.0
+    return q, m
+
+
+def test_vicinity_hinge_hand_computed_and_its_gradient() -> None:
+    from maqp.patch.loss import vicinity_loss
+
+    q, m = _band_example()
+    q.requires_grad_(True)
+    cfg = AQPLossConfig(vicinity_weight=1.0, band_px=2, vicinity_margin=0.1, vicinity_topk=1)
+    loss, parts = vicinity_loss(q, m, cfg)
+    assert parts["band_q"] == pytest.approx(0.8) and parts["far_q"] == pytest.approx(0.5)
+    assert float(loss.detach()) == pytest.approx(0.8 - 0.5 + 0.1)
+    loss.backward()
+    g = q.grad[0, 0]
+    assert float(g[5, 7]) == pytest.approx(1.0) and float(g[0, 11]) == pytest.approx(-1.0)  # band down, far up
+    assert int((g != 0).sum()) == 2
+    # top-k mean: k = 4 averages the band's 4 largest values (0.8 and three zeros)
+    l4, p4 = vicinity_loss(q.detach(), m, AQPLossConfig(vicinity_weight=1.0, band_px=2, vicinity_topk=4))
+    assert p4["band_q"] == pytest.approx(0.2)
+    # satisfied hinge: the band already 0.1 below the far peak -> 0
+    q2 = q.detach().clone()
+    q2[0, 0, 5, 7] = 0.3
+    l2, _ = vicinity_loss(q2, m, cfg)
+    assert float(l2) == 0.0
+    # inner px: a band starting 2 px out misses the peak 1 px from the mask
+    _, p3 = vicinity_loss(q.detach(), m, AQPLossConfig(vicinity_weight=1.0, band_px=3, band_inner_px=1,
+                                                       vicinity_topk=1))
+    assert p3["band_q"] == pytest.approx(0.0)
+
+
+def test_vicinity_term_is_off_by_default_and_adds_its_weight() -> None:
+    q, m = _band_example()
+    base, p0 = aqp_loss(q, m, torch.zeros(4, 12, 12))
+    assert "l_vic" not in p0
+    on, p1 = aqp_loss(q, m, torch.zeros(4, 12, 12), AQPLossConfig(vicinity_weight=2.0, band_px=2, vicinity_topk=1))
+    assert float(on - base) == pytest.approx(2.0 * p1["l_vic"]) and p1["l_vic"] == pytest.approx(0.4)
+    assert p1["loss"] == pytest.approx(float(on))
+
+
+def test_vicinity_band_wider_than_the_crop_and_bad_settings() -> None:
+    from maqp.patch.loss import vicinity_loss
+
+    q, m = _band_example()
+    with pytest.raises(ConfigError, match="as wide as the 12-px crop"):
+        aqp_loss(q, m, torch.zeros(4, 12, 12), AQPLossConfig(vicinity_weight=1.0, band_px=12))
+    with pytest.raises(ConfigError, match="crop"):
+        vicinity_loss(q, m, AQPLossConfig(band_px=4, far_px=20))
+    with pytest.raises(ConfigError, match="crop"):
+        AQPLossConfig(vicinity_weight=1.0, band_px=224).check_size(224)
+    AQPLossConfig(band_px=224).check_size(224)  # off: not checked
+    for bad in ({"band_px": 0}, {"band_px": 4, "band_inner_px": 4}, {"band_px": 4, "far_px": 2},
+                {"vicinity_topk": 0}, {"vicinity_weight": -1.0}):
+        with pytest.raises(ConfigError):
+            AQPLossConfig(**bad)
+    # a mask whose band covers the rest of the map: no far region, the image does not count
+    full = torch.ones(1, 1, 12, 12)
+    full[0, 0, 0, 0] = 0.0
+    l, p = vicinity_loss(q, full, AQPLossConfig(vicinity_weight=1.0, band_px=2))
+    assert float(l) == 0.0 and p["vic_images"] == 0.0
