@@ -139,3 +139,97 @@ def test_evaluate_accepts_zoo_names_and_re_exported_zoo_files(tmp_path) -> None:
     save_weights(other, create_model("ggcnn2").state_dict(), {"arch": "ggcnn2", "in_channels": 4, "input_size": 300})
     r = _invoke(["patch", "evaluate", "--patch", str(patch), "--weights", str(other), *opts])
     assert r.exit_code == 2 and "other weights" in r.output
+
+
+def _small_grconvnet(tmp_path):
+    from maqp.models import create_model
+    from maqp.weights import save_weights
+
+    net = create_model("grconvnet", in_channels=4, channel_size=4)
+    w = tmp_path / "net.safetensors"
+    save_weights(w, net.state_dict(), {"arch": "grconvnet", "in_channels": 4, "channel_size": 4, "input_size": 224})
+    return w
+
+
+def _photo_masks(root, n: int = 4):
+    import numpy as np
+    from PIL import Image
+
+    (root / "masks").mkdir(parents=True)
+    for i in range(n):
+        m = np.zeros((90, 120), np.uint8)
+        m[10:80, 20 + 4 * i:90] = 255
+        Image.fromarray(m).save(root / "masks" / f"p{i}.png")
+    return root
+
+
+def test_mask_aware_flags_round_trip_into_the_sidecar(tmp_path) -> None:
+    """--mask-source / --train-hands / --vicinity-weight ... reach patch.json; evaluate reports the rings and, with
+    --mask-source hands, warns about photos the patch was trained on."""
+    w = _small_grconvnet(tmp_path)
+    photos = _photo_masks(tmp_path / "hands")
+    out = tmp_path / "run"
+    common = ["--arch", "grconvnet", "--weights", str(w), "--dataset", "synthetic", "--data-opt", "num_scenes=3"]
+    r = _invoke(["patch", "train", *common, "--out", str(out), "--epochs", "1", "--steps-per-epoch", "1",
+                 "--batch-size", "2", "--eval-every", "0", "--final-positions", "0", "--threads", "1",
+                 "--no-tensorboard", "--no-progress", "--json", "--mask-source", "hands", "--train-hands",
+                 str(photos), "--synthetic-hands", "2", "--hands-split-seed", "3", "--hands-train-fraction", "0.5",
+                 "--hand-length", "0.5,0.8", "--over-prob", "0.7", "--reveal-dilate-px", "1",
+                 "--vicinity-weight", "0.5", "--band-px", "12", "--band-inner-px", "1", "--far-px", "20",
+                 "--vicinity-margin", "0.05", "--vicinity-topk", "8"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["mask_source"] == "hands" and summary["vicinity_weight"] == 0.5
+    meta = json.loads((out / "patch.json").read_text())
+    st = meta["settings"]
+    assert st["mask_source"] == "hands" and st["train_hands"] == str(photos) and st["synthetic_hands"] == 2
+    assert st["hands_split_seed"] == 3 and st["hand_masks"] == {"length_frac": [0.5, 0.8], "flip_prob": 0.5,
+                                                               "over_prob": 0.7, "object_height": 0.01,
+                                                               "dilate_px": 1}
+    assert {k: st["loss"][k] for k in ("vicinity_weight", "band_px", "band_inner_px", "far_px", "vicinity_margin",
+                                       "vicinity_topk")} == {"vicinity_weight": 0.5, "band_px": 12,
+                                                             "band_inner_px": 1, "far_px": 20,
+                                                             "vicinity_margin": 0.05, "vicinity_topk": 8}
+    photos_rec = meta["data"]["hand_masks"]["photos"]
+    train_stems = photos_rec["split"]["train"]
+    assert len(train_stems) == 2 and photos_rec["files"] == [f"masks/{s}.png" for s in train_stems]
+
+    ev = ["patch", "evaluate", "--patch", str(out), *common, "--split", "all", "--scales", "1", "--positions", "1",
+          "--no-timing", "--threads", "1", "--adapt", "none", "--json"]
+    r = _invoke(ev)
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["mask_source"] == "square" and res["patch_mask_source"] == "hands"
+    assert res["vicinity"]["geometry"] == "px" and res["vicinity"]["radii_px"] == [20.0, 50.0]
+    assert set(res["vicinity"]["aqp"]["rings"]) <= {"2cm", "5cm"}
+    # hands: the evaluation part of the same split, disjoint from the training photos
+    r = _invoke([*ev, "--mask-source", "hands", "--eval-hands", str(photos), "--hands-split-seed", "3",
+                 "--synthetic-hands", "2"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    files = res["hand_masks"]["photos"]["files"]
+    assert res["mask_source"] == "hands" and not {f.split("/")[1][:-4] for f in files} & set(train_stems)
+    assert res["hand_photo_overlap_with_training"] == []
+    # another split seed overlaps the training photos: said on stderr and recorded
+    r = _invoke([*ev, "--mask-source", "hands", "--eval-hands", str(photos), "--hands-split-seed", "4",
+                 "--hands-train-fraction", "0.01", "--synthetic-hands", "0"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["hand_photo_overlap_with_training"] and "warning" in r.output
+
+
+def test_mask_aware_bad_cli_inputs(tmp_path) -> None:
+    w = _small_grconvnet(tmp_path)
+    (tmp_path / "empty" / "images").mkdir(parents=True)
+    common = ["patch", "train", "--arch", "grconvnet", "--weights", str(w), "--dataset", "synthetic",
+              "--data-opt", "num_scenes=2", "--epochs", "1", "--steps-per-epoch", "1", "--threads", "1",
+              "--no-progress", "--no-tensorboard"]
+    r = _invoke([*common, "--out", str(tmp_path / "a"), "--mask-source", "hands", "--train-hands",
+                 str(tmp_path / "empty")])
+    assert r.exit_code == 2 and "no masks/*.png" in r.output and str(tmp_path / "empty") in r.output
+    r = _invoke([*common, "--out", str(tmp_path / "b"), "--vicinity-weight", "1", "--band-px", "224"])
+    assert r.exit_code == 2 and "as wide as the 224-px crop" in r.output
+    r = _invoke([*common, "--out", str(tmp_path / "c"), "--mask-source", "disc"])
+    assert r.exit_code == 2 and "mask_source" in r.output
+    r = _invoke([*common, "--out", str(tmp_path / "d"), "--hand-length", "0.9,0.2", "--mask-source", "hands"])
+    assert r.exit_code == 2 and "--hand-length" in r.output

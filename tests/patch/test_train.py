@@ -147,3 +147,114 @@ def test_evaluation_is_deterministic() -> None:
     none = evaluate_patch(net, x, p, EvalConfig(n_scales=3, n_positions=2, adapt="none"))
     assert none["qacc_pqgd"] is None and none["qacc"] == a["qacc"]
     assert none["runtime_batch_s"] > 0 and none["runtime_frame_s"] > 0
+
+
+# ------------------------------------------------------------------------------ mask-aware training (issue 15)
+class _Wide(torch.nn.Module):
+    """Two 5×5 convolutions (13-px receptive field): the patch reaches a few pixels past the mask."""
+
+    def __init__(self, seed: int = 2) -> None:
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.a = torch.nn.Conv2d(4, 8, 5, padding=2)
+        self.b = torch.nn.Conv2d(8, 4, 5, padding=2)
+        with torch.no_grad():
+            for p in self.parameters():
+                p.copy_(torch.randn(p.shape, generator=g) * 0.2)
+
+    def forward(self, x):
+        y = self.b(torch.tanh(self.a(x)))
+        return y[:, 0:1], y[:, 1:2], y[:, 2:3], y[:, 3:4]
+
+
+def _photos(tmp_path, n: int = 4):
+    import numpy as np
+    from PIL import Image
+
+    (tmp_path / "masks").mkdir(parents=True)
+    for i in range(n):
+        m = np.zeros((60, 80), np.uint8)
+        m[10:50, 20 + 3 * i:60] = 255
+        Image.fromarray(m).save(tmp_path / "masks" / f"h{i}.png")
+    return tmp_path
+
+
+def test_vicinity_loss_lowers_the_band_quality_against_weight_zero() -> None:
+    from maqp.patch import AQPLossConfig, insert_patch_through_mask
+    from maqp.patch.loss import vicinity_loss
+    from maqp.patch.paste import build_hand_mask_bank, sample_hand_masks
+
+    x = _data(0)
+    x_ev = _data(5, 8)
+    m_ev = sample_hand_masks(build_hand_mask_bank(4, seed=9, canvas=64), x_ev, torch.Generator().manual_seed(3))
+    probe = AQPLossConfig(vicinity_weight=1.0, band_px=2, vicinity_topk=4)
+    out = {}
+    for w in (0.0, 1.0):
+        cfg = _cfg(epochs=1, steps_per_epoch=40, lr=0.1, lr_milestones=(), eval_every=0, mask_source="hands",
+                   synthetic_hands=4, hand_canvas=64,
+                   loss=AQPLossConfig(vicinity_weight=w, band_px=2, vicinity_topk=4))
+        res = train_patch(_Wide(), x, None, cfg, progress=False, log=None)
+        with torch.no_grad():
+            q = _Wide()(insert_patch_through_mask(x_ev, res.patch, m_ev))[0]
+        out[w] = vicinity_loss(q, m_ev.float(), probe)[1]
+        if w > 0:
+            assert "l_vic" in res.history[-1] and res.history[-1]["vic_images"] > 0
+    assert out[1.0]["band_q"] < out[0.0]["band_q"] - 0.2
+    assert out[1.0]["l_vic"] < out[0.0]["l_vic"]
+
+
+def test_hand_mask_training_is_deterministic_and_recorded(tmp_path) -> None:
+    photos = _photos(tmp_path / "photos")
+    x = _data(0)
+    cfg = _cfg(epochs=1, steps_per_epoch=4, eval_every=0, mask_source="mixed", synthetic_hands=3, hand_canvas=64,
+               train_hands=str(photos), hands_split_seed=1)
+    a = train_patch(TinyNet(), x, None, cfg, out_dir=tmp_path / "a", progress=False, log=None)
+    b = train_patch(TinyNet(), x, None, cfg, progress=False, log=None)
+    sq = train_patch(TinyNet(), x, None, _cfg(epochs=1, steps_per_epoch=4, eval_every=0), progress=False, log=None)
+    assert torch.equal(a.patch.rgb, b.patch.rgb) and not torch.equal(a.patch.rgb, sq.patch.rgb)
+    meta = json.loads((tmp_path / "a" / "patch.json").read_text())
+    hm = meta["data"]["hand_masks"]
+    split = hm["photos"]["split"]
+    assert hm["mask_source"] == "mixed" and hm["synthetic"]["n"] == 3 and hm["mixed_square_prob"] == 0.5
+    assert len(split["train"]) == 2 and len(split["eval"]) == 2 and not set(split["train"]) & set(split["eval"])
+    assert hm["photos"]["files"] == [f"masks/{s}.png" for s in split["train"]]
+    assert meta["settings"]["mask_source"] == "mixed" and meta["settings"]["train_hands"] == str(photos)
+    assert meta["settings"]["hand_masks"]["length_frac"] == [0.4, 1.0]
+    # the square default is the paper's and records it
+    assert json.loads(json.dumps(PatchTrainConfig().to_dict()))["mask_source"] == "square"
+
+
+def test_mask_aware_bad_inputs(tmp_path) -> None:
+    x = _data(0)
+    (tmp_path / "nomasks" / "images").mkdir(parents=True)
+    with pytest.raises(DataError, match="nomasks"):
+        train_patch(TinyNet(), x, None, _cfg(mask_source="hands", train_hands=str(tmp_path / "nomasks")),
+                    progress=False, log=None)
+    from maqp.patch import AQPLossConfig
+
+    with pytest.raises(ConfigError, match="as wide as the 24-px crop"):
+        train_patch(TinyNet(), x, None, _cfg(loss=AQPLossConfig(vicinity_weight=1.0, band_px=S)),
+                    progress=False, log=None)
+    with pytest.raises(ConfigError, match="train_hands"):
+        _cfg(train_hands=str(tmp_path))
+    with pytest.raises(ConfigError, match="mask_source"):
+        _cfg(mask_source="circle")
+    with pytest.raises(ConfigError, match="needs hand masks"):
+        _cfg(mask_source="hands", synthetic_hands=0)
+
+
+def test_a_state_from_before_the_new_settings_resumes(tmp_path) -> None:
+    x = _data(0)
+    cfg = _cfg(epochs=2, steps_per_epoch=3, eval_every=0)
+    train_patch(TinyNet(), x, None, _cfg(epochs=1, steps_per_epoch=3, eval_every=0), out_dir=tmp_path,
+                progress=False, log=None)
+    st = json.loads((tmp_path / "state.json").read_text())
+    for k in ("mask_source", "hand_masks", "synthetic_hands", "train_hands", "hands_split_seed",
+              "hands_train_fraction", "hand_canvas", "mixed_square_prob"):
+        st["settings"].pop(k)
+    for k in ("vicinity_weight", "band_px", "band_inner_px", "far_px", "vicinity_margin", "vicinity_topk"):
+        st["settings"]["loss"].pop(k)
+    st["settings"]["epochs"] = 2  # (so that only the missing keys could differ)
+    (tmp_path / "state.json").write_text(json.dumps(st))
+    res = train_patch(TinyNet(), x, None, cfg, out_dir=tmp_path, progress=False, log=None)
+    assert res.resumed_from == 3 and res.steps == 6

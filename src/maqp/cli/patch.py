@@ -35,6 +35,38 @@ def _data_opts(items: Optional[list[str]]) -> dict[str, Any]:
     return out
 
 
+def _hand_config(length: str, over_prob: float, dilate_px: int):
+    from maqp.patch.paste import HandMaskConfig
+
+    return HandMaskConfig(length_frac=_range_le(length, "--hand-length"), over_prob=over_prob, dilate_px=dilate_px)
+
+
+def _range_le(text: str, name: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise MaqpError(f"{name} expects LO,HI (e.g. 0.4,1.0), got {text!r}") from None
+    if not 0 < lo <= hi:
+        raise MaqpError(f"{name}: need 0 < LO <= HI, got {text!r}")
+    return lo, hi
+
+
+def hand_photo_overlap(patch_meta: dict[str, Any] | None, root: Optional[Path], stems: list[str]) -> list[str]:
+    """The photo stems of ``root`` used now that the patch's training also used (its sidecar's
+    ``data.hand_masks.photos``), comparing resolved folders; [] when disjoint or unknown."""
+    photos = (((patch_meta or {}).get("data") or {}).get("hand_masks") or {}).get("photos") or {}
+    if root is None or not photos.get("root"):
+        return []
+    try:
+        same = Path(photos["root"]).resolve() == Path(root).resolve()
+    except OSError:
+        same = False
+    if not same:
+        return []
+    used = {Path(f).stem for f in photos.get("files", [])}
+    return sorted(used & set(stems))
+
+
 def _setup_threads(threads: int) -> None:
     import torch
 
@@ -123,6 +155,34 @@ def register(app: typer.Typer) -> None:
         soft_weight: float = typer.Option(0.0, "--soft-weight",
                                           help="Weight of the smooth Q-ACC surrogate term (extension; 0 = paper)."),
         soft_tau: float = typer.Option(0.05, "--soft-tau", help="Temperature of the Q-ACC surrogate."),
+        mask_source: str = typer.Option("square", "--mask-source",
+                                        help="square (the paper) | hands (patch revealed through random hand masks, "
+                                             "as in the pipeline) | mixed (each image: square or hand, p = 0.5)."),
+        train_hands: Optional[Path] = typer.Option(None, "--train-hands",
+                                                   help="Hand-photo folder with masks/*.png: its training part "
+                                                        "(--hands-train-fraction, seeded split) adds real hand masks."),
+        synthetic_hands: int = typer.Option(64, "--synthetic-hands", min=0,
+                                            help="Synthetic hand silhouettes in the mask bank (0: photos only)."),
+        hands_split_seed: int = typer.Option(0, "--hands-split-seed", help="Seed of the photo train/eval split."),
+        hands_train_fraction: float = typer.Option(0.5, "--hands-train-fraction",
+                                                   help="Fraction of the photos used for training (rest: evaluation)."),
+        hand_length: str = typer.Option("0.4,1.0", "--hand-length",
+                                        help="Hand length range LO,HI as fractions of the input size."),
+        over_prob: float = typer.Option(0.5, "--over-prob", help="Probability a hand is placed partly over an object."),
+        reveal_dilate_px: int = typer.Option(0, "--reveal-dilate-px", min=0,
+                                             help="Reveal the patch on the hand mask dilated by N px (0: the mask)."),
+        mixed_square_prob: float = typer.Option(0.5, "--mixed-square-prob", help="mixed: probability of a square."),
+        vicinity_weight: float = typer.Option(0.0, "--vicinity-weight",
+                                              help="Weight of the vicinity hinge on the raw quality around the mask "
+                                                   "(extension; 0 = the paper's loss)."),
+        band_px: int = typer.Option(16, "--band-px", min=1, help="Vicinity band width around the mask (px)."),
+        band_inner_px: int = typer.Option(0, "--band-inner-px", min=0,
+                                          help="Skip this many px next to the mask (e.g. the 1-px zeroing dilation)."),
+        far_px: Optional[int] = typer.Option(None, "--far-px", min=1,
+                                             help="'Far' = beyond this many px from the mask (default --band-px)."),
+        vicinity_margin: float = typer.Option(0.1, "--vicinity-margin",
+                                              help="Hinge margin (raw quality units) below the far peak."),
+        vicinity_topk: int = typer.Option(16, "--vicinity-topk", min=1, help="Top-k mean used as a smooth maximum."),
         seed: int = typer.Option(0, "--seed"),
         augment: bool = typer.Option(False, "--augment/--no-augment", help="Random rotate/zoom copies of the train set."),
         augment_copies: int = typer.Option(4, "--augment-copies", min=1, help="Augmented copies per image (--augment)."),
@@ -162,10 +222,17 @@ def register(app: typer.Typer) -> None:
                 init=init, modalities=modalities, sigma_p=sigma_p, rgb_range=_range(rgb_range, "--rgb-range"),
                 depth_range=_range(depth_range, "--depth-range"), min_scale=min_scale, max_scale=max_scale,
                 loss=AQPLossConfig(mode=loss, alpha_var=alpha_var, beta_diff=beta_diff, gamma_tv=gamma_tv,
-                                   tv_floor=tv_floor, soft_weight=soft_weight, soft_tau=soft_tau),
+                                   tv_floor=tv_floor, soft_weight=soft_weight, soft_tau=soft_tau,
+                                   vicinity_weight=vicinity_weight, band_px=band_px, band_inner_px=band_inner_px,
+                                   far_px=far_px, vicinity_margin=vicinity_margin, vicinity_topk=vicinity_topk),
                 seed=seed, eval=EvalConfig(n_scales=eval_scales, n_positions=eval_positions, timing=False),
                 eval_every=eval_every, checkpoint_every=checkpoint_every, tensorboard=tensorboard,
+                mask_source=mask_source, hand_masks=_hand_config(hand_length, over_prob, reveal_dilate_px),
+                synthetic_hands=synthetic_hands, train_hands=None if train_hands is None else str(train_hands),
+                hands_split_seed=hands_split_seed, hands_train_fraction=hands_train_fraction,
+                mixed_square_prob=mixed_square_prob,
             )
+            cfg.loss.check_size(size)
             t_load = time.perf_counter()
             x_tr = stack_inputs(tr, f"the train split of {dataset}", copies=augment_copies if augment else 1)
             x_te = stack_inputs(te, f"the test split of {dataset}")
@@ -185,6 +252,8 @@ def register(app: typer.Typer) -> None:
                 "out": str(out), "steps": res.steps, "resumed_from": res.resumed_from,
                 "train_wall_s": res.train_wall_s, "threads": torch.get_num_threads(),
                 "last_epoch": res.history[-1] if res.history else None,
+                "mask_source": mask_source, "hand_masks": data.get("hand_masks"),
+                "vicinity_weight": vicinity_weight,
             }
             if final_positions > 0:
                 ev = evaluate_patch(model, x_te, res.patch, EvalConfig(n_scales=eval_scales, n_positions=final_positions,
@@ -230,6 +299,25 @@ def register(app: typer.Typer) -> None:
         timing: bool = typer.Option(True, "--timing/--no-timing", help="Measure runtimes (batch 8 and 1 frame)."),
         allow_other_network: bool = typer.Option(False, "--allow-other-network",
                                                  help="Evaluate a patch trained on another network (transfer)."),
+        mask_source: str = typer.Option("square", "--mask-source",
+                                        help="square (placement schedule) | hands (the full patch revealed through "
+                                             "--scales × --positions random hand masks per image)."),
+        eval_hands: Optional[Path] = typer.Option(None, "--eval-hands",
+                                                  help="Hand-photo folder (masks/*.png): its evaluation part of the "
+                                                       "seeded split joins the hand masks."),
+        synthetic_hands: int = typer.Option(64, "--synthetic-hands", min=0,
+                                            help="Synthetic hand silhouettes (--mask-source hands)."),
+        hand_bank_seed: int = typer.Option(1001, "--hand-bank-seed",
+                                           help="Seed of the synthetic silhouettes (training uses the patch seed, 0)."),
+        hands_split_seed: int = typer.Option(0, "--hands-split-seed"),
+        hands_train_fraction: float = typer.Option(0.5, "--hands-train-fraction"),
+        hand_length: str = typer.Option("0.4,1.0", "--hand-length", help="Hand length LO,HI, fractions of S."),
+        over_prob: float = typer.Option(0.5, "--over-prob"),
+        reveal_dilate_px: int = typer.Option(0, "--reveal-dilate-px", min=0),
+        vicinity: bool = typer.Option(True, "--vicinity/--no-vicinity",
+                                      help="Ring quality around the square / mask vs zeroing alone and clean (px)."),
+        vicinity_px_per_m: float = typer.Option(1000.0, "--vicinity-px-per-m",
+                                                help="Pixel rings: radius px = r_m × this (2 cm → 20 px)."),
         threads: int = typer.Option(0, "--threads", min=0),
         channels_last: bool = typer.Option(True, "--channels-last/--no-channels-last"),
         data_opt: Optional[list[str]] = typer.Option(None, "--data-opt"),
@@ -262,13 +350,35 @@ def register(app: typer.Typer) -> None:
                 max_scale=max_scale, seed=seed, adapt=adapt, timing=timing,
                 pqgd=PQGDConfig(eps=pqgd_eps, alpha=pqgd_alpha, iterations=pqgd_iterations,
                                 value_clip=None if value_clip == "none" else value_clip),
+                mask_source=mask_source, hand_masks=_hand_config(hand_length, over_prob, reveal_dilate_px),
+                vicinity=vicinity, vicinity_px_per_m=vicinity_px_per_m,
             )
-            res = evaluate_patch(model, x, pp, cfg)
+            bank, overlap = None, []
+            if mask_source == "hands":
+                from maqp.patch.paste import build_hand_mask_bank, split_hand_photos
+
+                hsplit = None if eval_hands is None else split_hand_photos(eval_hands, hands_train_fraction,
+                                                                           hands_split_seed)
+                if hsplit is not None and not hsplit.eval:
+                    raise MaqpError(f"--eval-hands {eval_hands}: the split leaves no photo for evaluation")
+                bank = build_hand_mask_bank(synthetic_hands, eval_hands, None if hsplit is None else hsplit.eval,
+                                            seed=hand_bank_seed, photo_split=hsplit)
+                if hsplit is not None:
+                    overlap = hand_photo_overlap(pp.meta, eval_hands, list(hsplit.eval))
+                    if overlap:
+                        typer.echo(f"warning: the patch was trained on {len(overlap)} of these evaluation photos "
+                                   f"({', '.join(overlap)})", err=True)
+            elif eval_hands is not None:
+                raise MaqpError("--eval-hands needs --mask-source hands")
+            res = evaluate_patch(model, x, pp, cfg, hand_bank=bank)
             import torch
 
             res.update({"patch": str(patch), "network": ident, "dataset": dataset, "split": split,
                         "source_indices": [int(i) for i in getattr(ds, "source_indices", [])],
-                        "threads": torch.get_num_threads(), "modalities": pp.modalities})
+                        "threads": torch.get_num_threads(), "modalities": pp.modalities,
+                        "patch_mask_source": ((((pp.meta or {}).get("data") or {}).get("hand_masks") or {})
+                                              .get("mask_source", "square")),
+                        "hand_photo_overlap_with_training": overlap})
             if out_json is not None:
                 write_json(out_json, res)
         except MaqpError as e:
@@ -283,3 +393,12 @@ def register(app: typer.Typer) -> None:
             if "runtime_batch_s" in res:
                 line += f"; {res['runtime_batch_s']:.3f} s / batch of 8, {res['runtime_frame_s']:.4f} s / frame"
             typer.echo(line)
+            vic = res.get("vicinity")
+            if vic:
+                agg = vic["pqgd"] or vic["aqp"]
+                for key, r in agg["rings"].items():
+                    typer.echo(f"ring {key} ({r.get('radius_m', 0) * vicinity_px_per_m:.0f} px, "
+                               f"{'after PQGD' if vic['pqgd'] else 'pasted'}): max Q̂ {r['max_mean']:.3f} "
+                               f"(zeroing alone {r.get('max_zero_mean', float('nan')):.3f}, clean "
+                               f"{r.get('max_clean_mean', float('nan')):.3f}), raw max {r['max_raw_mean']:.3f}, "
+                               f"{r['n']} images")

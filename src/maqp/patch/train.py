@@ -6,6 +6,16 @@ network's quality map, steps, and clips the patches (only the patches) to their 
 multiplied by ``lr_gamma`` at each fraction of the schedule in ``lr_milestones`` (0.6 and 0.8 of 50 epochs =
 epochs 30 and 40, as the reference ``MultiStepLR``).
 
+Mask sources (issue 15, item 2; ``mask_source``): ``'square'`` (default, the paper's reproduction) pastes the
+resized patch as a square (:func:`maqp.patch.paste.paste_patches`); ``'hands'`` reveals the full S×S patch through
+a random hand-shaped mask per image with :func:`maqp.patch.paste.insert_patch_through_mask` — the function the
+pipeline uses — the masks drawn from a bank of synthetic hand silhouettes (``synthetic_hands``) and the hand masks
+of the *training* part of a photo folder (``train_hands``, split by :func:`maqp.patch.paste.split_hand_photos`
+with ``hands_split_seed`` / ``hands_train_fraction``; the evaluation uses the other part), randomly scaled,
+rotated, mirrored and placed partly over objects (:class:`maqp.patch.paste.HandMaskConfig`); ``'mixed'``: each
+image gets the square (probability ``mixed_square_prob``, default 0.5) or a hand mask. The sidecar's
+``data.hand_masks`` records the source, the synthetic seed and count, and the photo files and split used.
+
 Reproducibility: the batch of step ``t`` (indices from a stream of seeded permutations of the training set) and its
 placement (a generator seeded from ``(seed, t)``) depend only on ``seed`` and ``t``, so a run resumed from a
 checkpoint makes exactly the steps an uninterrupted run would have made.
@@ -33,7 +43,16 @@ from torch.utils.data import Dataset
 from maqp.errors import ConfigError, DataError
 from maqp.patch.evaluate import EvalConfig, evaluate_patch, freeze, stack_inputs
 from maqp.patch.loss import AQPLossConfig, aqp_loss
-from maqp.patch.paste import paste_patches, sample_placement
+from maqp.patch.paste import (
+    MASK_SOURCES,
+    HandMaskConfig,
+    build_hand_mask_bank,
+    insert_patch_through_mask,
+    paste_patches,
+    sample_hand_masks,
+    sample_placement,
+    split_hand_photos,
+)
 from maqp.patch.patches import (
     INITS,
     MODALITIES,
@@ -41,6 +60,7 @@ from maqp.patch.patches import (
     check_choice,
     init_patches,
     modalities_for,
+    modality_channels,
     save_patch,
     save_tensors,
     write_json,
@@ -75,10 +95,36 @@ class PatchTrainConfig:
     eval_every: int = 1  # epochs; 0 = no per-epoch evaluation
     checkpoint_every: int = 50  # steps (also at every epoch end); 0 = epoch ends only
     tensorboard: bool = True
+    # mask-aware training (module docstring; 'square' = the paper)
+    mask_source: str = "square"
+    hand_masks: HandMaskConfig = field(default_factory=HandMaskConfig)
+    synthetic_hands: int = 64
+    train_hands: str | None = None
+    hands_split_seed: int = 0
+    hands_train_fraction: float = 0.5
+    hand_canvas: int = 256
+    mixed_square_prob: float = 0.5
 
     def __post_init__(self) -> None:
         check_choice("init", self.init, INITS)
         check_choice("modalities", self.modalities, MODALITIES)
+        check_choice("mask_source", self.mask_source, MASK_SOURCES)
+        if isinstance(self.hand_masks, dict):
+            hm = dict(self.hand_masks)
+            if "length_frac" in hm:
+                hm["length_frac"] = tuple(hm["length_frac"])
+            self.hand_masks = HandMaskConfig(**hm)
+        if self.mask_source == "square" and self.train_hands is not None:
+            raise ConfigError("train_hands (--train-hands) is only used with mask_source 'hands' or 'mixed'")
+        if self.mask_source != "square" and int(self.synthetic_hands) <= 0 and self.train_hands is None:
+            raise ConfigError(f"mask_source {self.mask_source!r} needs hand masks: synthetic_hands > 0 "
+                              "(--synthetic-hands) and/or a photo folder (--train-hands)")
+        if int(self.synthetic_hands) < 0:
+            raise ConfigError(f"synthetic_hands must be >= 0, got {self.synthetic_hands}")
+        if not 0.0 <= float(self.mixed_square_prob) <= 1.0:
+            raise ConfigError(f"mixed_square_prob must be in [0, 1], got {self.mixed_square_prob}")
+        if self.train_hands is not None:
+            self.train_hands = str(self.train_hands)
         for k in ("epochs", "steps_per_epoch", "batch_size"):
             if getattr(self, k) < 1:
                 raise ConfigError(f"{k} must be >= 1, got {getattr(self, k)}")
@@ -106,6 +152,7 @@ class PatchTrainConfig:
         d["lr_milestones"] = list(self.lr_milestones)
         d["rgb_range"] = list(self.rgb_range)
         d["depth_range"] = list(self.depth_range)
+        d["hand_masks"]["length_frac"] = list(self.hand_masks.length_frac)
         return d
 
     def identity(self) -> dict[str, Any]:
@@ -245,6 +292,7 @@ def train_patch(
     if x_test is not None and tuple(x_test.shape[1:]) != (c, h, w):
         raise DataError(f"test inputs {tuple(x_test.shape[1:])} differ from training inputs {(c, h, w)}")
     modalities_for(c, cfg.modalities)
+    cfg.loss.check_size(h)  # a vicinity band wider than the crop: refuse before anything long
     freeze(model)
     size = h
     network = dict(network or {})
@@ -253,6 +301,23 @@ def train_patch(
     data = dict(data or {})
     data.setdefault("n_train", int(n))
     data.setdefault("n_test", int(x_test.shape[0]) if x_test is not None else 0)
+    bank = None
+    if cfg.mask_source == "square":
+        data["hand_masks"] = {"mask_source": "square"}
+    else:
+        split = None
+        if cfg.train_hands is not None:
+            split = split_hand_photos(cfg.train_hands, cfg.hands_train_fraction, cfg.hands_split_seed)
+            if not split.train:
+                raise ConfigError(f"--train-hands {cfg.train_hands}: the split (fraction {cfg.hands_train_fraction}, "
+                                  f"seed {cfg.hands_split_seed}) leaves no photo for training")
+        bank = build_hand_mask_bank(cfg.synthetic_hands, cfg.train_hands, None if split is None else split.train,
+                                    seed=cfg.seed, canvas=cfg.hand_canvas, photo_split=split)
+        data["hand_masks"] = {"mask_source": cfg.mask_source, **bank.info,
+                              "placement": asdict(cfg.hand_masks),
+                              "mixed_square_prob": cfg.mixed_square_prob if cfg.mask_source == "mixed" else None}
+    d_ch = modality_channels(c)[0]
+    depth_channel = d_ch[0] if d_ch else None
 
     out = Path(out_dir) if out_dir is not None else None
     start_step, history, train_wall = 0, [], 0.0
@@ -307,8 +372,9 @@ def train_patch(
                 g["lr"] = b * f
             idx = batch_indices(step, n, cfg.batch_size, cfg.seed)
             xb = x_train[idx]
-            pl = sample_placement(len(idx), size, patch.size, cfg.min_scale, cfg.max_scale, step_generator(step, cfg.seed))
-            x_adv, m = paste_patches(xb, patch, pl)
+            gen = step_generator(step, cfg.seed)
+            pl = sample_placement(len(idx), size, patch.size, cfg.min_scale, cfg.max_scale, gen)
+            x_adv, m = reveal_batch(xb, patch, pl, cfg, bank, gen, depth_channel)
             out_maps = model(x_adv)
             q = out_maps[0] if isinstance(out_maps, (tuple, list)) else out_maps["pos"]
             loss, parts = aqp_loss(q, m, tv_tensor(patch), cfg.loss)
@@ -363,6 +429,28 @@ def train_patch(
     return PatchTrainResult(patch.detach(), history, out, step, train_wall, start_step)
 
 
+def reveal_batch(x: torch.Tensor, patch: PatchPair, placement: Any, cfg: PatchTrainConfig, bank: Any,
+                 generator: torch.Generator, depth_channel: int | None = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """One training batch's patched inputs and masks (N×C×S×S, N×1×S×S float) for ``cfg.mask_source``.
+
+    ``'square'``: :func:`paste_patches` at ``placement``. ``'hands'``: a hand mask per image from ``bank``
+    (:func:`sample_hand_masks`, drawn from ``generator`` after the placement), the full patch revealed through it
+    by :func:`insert_patch_through_mask`. ``'mixed'``: both, then per image the square with probability
+    ``cfg.mixed_square_prob`` (one more draw from ``generator``).
+    """
+    if cfg.mask_source == "square":
+        return paste_patches(x, patch, placement)
+    hm = sample_hand_masks(bank, x, generator, cfg.hand_masks, depth_channel)
+    x_hand = insert_patch_through_mask(x, patch, hm)
+    m_hand = hm.to(x.dtype)
+    if cfg.mask_source == "hands":
+        return x_hand, m_hand
+    x_sq, m_sq = paste_patches(x, patch, placement)
+    use_sq = (torch.rand(x.shape[0], generator=generator) < float(cfg.mixed_square_prob)).to(x.device)
+    sel = use_sq[:, None, None, None]
+    return torch.where(sel, x_sq, x_hand), torch.where(sel, m_sq, m_hand)
+
+
 def _sidecar(
     cfg: PatchTrainConfig, network: dict[str, Any], data: dict[str, Any], history: list[dict[str, Any]], step: int,
     train_wall: float,
@@ -381,6 +469,16 @@ def _sidecar(
     }
 
 
+def _with_defaults(have: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    out = dict(have)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = {**v, **out[k]}
+    return out
+
+
 def _resume(
     out: Path, cfg: PatchTrainConfig, network: dict[str, Any], patch: PatchPair, opt: torch.optim.Optimizer
 ) -> tuple[int, list[dict[str, Any]], float, dict[str, float]]:
@@ -395,7 +493,8 @@ def _resume(
     if st.get("format") != STATE_FORMAT:
         raise DataError(f"{out / 'state.json'}: not a patch-training state ({st.get('format')!r})")
     want = json.loads(json.dumps(cfg.identity()))
-    have = st.get("settings", {})
+    # a state written before a setting existed ran with that setting's default
+    have = _with_defaults(st.get("settings", {}), json.loads(json.dumps(PatchTrainConfig().identity())))
     diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
     if diff:
         raise ConfigError(
