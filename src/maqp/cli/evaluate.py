@@ -1,13 +1,31 @@
-"""``maqp evaluate``: O-ACC of a grasp network on a dataset."""
+"""``maqp evaluate``: O-ACC of a grasp network on a dataset.
+
+Depth must be metres. Items whose depth does not look like it (median valid reading above 20 m: millimetres; or
+readings above 10 km, e.g. ``1e30``) are evaluated, counted and reported in one ``warning:`` line (and in the
+``--json`` object as ``depth_warnings``); ``--strict-depth`` refuses them instead (exit 2, naming the file). See
+:meth:`maqp.data.GraspDataset.sample`.
+
+``--figures DIR`` must be a new or empty folder unless ``--overwrite``, which first removes the figures of an earlier
+evaluation there (``NNNN_ok.png`` / ``NNNN_fail.png``) and keeps anything else. A folder that cannot be written is a
+one-line error with exit code 1.
+"""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from maqp.cli._common import MaqpError, fail, print_json
+from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, prepare_output_dir, print_json,
+                              with_one_line_warnings)
+
+_FIGURE = re.compile(r"^\d{4,}_(ok|fail)\.png$")
+
+
+def _is_figure(p: Path) -> bool:
+    return p.is_file() and _FIGURE.match(p.name) is not None
 
 
 def parse_data_options(items: list[str] | None) -> dict:
@@ -35,7 +53,7 @@ def channels_for(in_channels: int) -> str:
 
 
 def load_model_and_dataset(arch: Optional[str], weights: Path, dataset: str, root: Optional[Path], split: str,
-                           data_opts: dict):
+                           data_opts: dict, strict_depth: bool = False):
     """Build the network from ``weights`` and a deterministic dataset matched to its input size and channels."""
     from maqp.data import DataConfig, create_dataset
     from maqp.weights import load_model
@@ -43,13 +61,14 @@ def load_model_and_dataset(arch: Optional[str], weights: Path, dataset: str, roo
     model = load_model(weights, arch=arch)
     cfg = model.config
     dcfg = DataConfig(input_size=cfg.input_size, channels=channels_for(cfg.in_channels),
-                      width_scale=cfg.width_scale_train)
+                      width_scale=cfg.width_scale_train, strict_depth=strict_depth)
     ds = create_dataset(dataset, root=root, split=split, config=dcfg, **data_opts)
     return model, ds
 
 
 def register(app: typer.Typer) -> None:
     @app.command("evaluate")
+    @with_one_line_warnings
     def evaluate(
         weights: Path = typer.Option(..., "--weights", "-w", help="Weight file (.safetensors) of the network."),
         arch: Optional[str] = typer.Option(None, "--arch", "-a",
@@ -65,13 +84,24 @@ def register(app: typer.Typer) -> None:
         data_opt: Optional[list[str]] = typer.Option(None, "--data-opt",
                                                      help="Extra dataset option KEY=VALUE (repeatable), e.g. "
                                                           "num_scenes=200."),
-        figures: Optional[Path] = typer.Option(None, "--figures", help="Folder for prediction figures (PNG)."),
+        figures: Optional[Path] = typer.Option(None, "--figures",
+                                               help="Folder for prediction figures (PNG); must be new or empty "
+                                                    "unless --overwrite."),
+        overwrite: bool = typer.Option(False, "--overwrite",
+                                       help="Reuse a non-empty --figures folder: remove an earlier evaluation's "
+                                            "figures there first."),
+        strict_depth: bool = typer.Option(False, "--strict-depth",
+                                          help="Refuse depth that does not look like metres (median > 20 m, or "
+                                               "readings > 10 km) instead of warning."),
         num_figures: int = typer.Option(12, "--num-figures", min=0),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object (o_acc, n, successes, samples)."),
     ) -> None:
         """Top-1 O-ACC (IoU > 0.25 and |angle difference| <= 30 deg) of a network on a dataset, unaugmented."""
+        import warnings
+
         from rich.progress import Progress
 
+        from maqp.data.checks import DepthUnitsWarning
         from maqp.evaluation import OAccConfig, evaluate_oacc
 
         try:
@@ -79,26 +109,41 @@ def register(app: typer.Typer) -> None:
                 raise MaqpError(f"--split must be test, train or all, not {split!r}")
             if width_decode not in {"reference", "consistent"}:
                 raise MaqpError(f"--width-decode must be reference or consistent, not {width_decode!r}")
-            model, ds = load_model_and_dataset(arch, weights, dataset, root, split, parse_data_options(data_opt))
+            want_figures = figures is not None and num_figures > 0
+            if want_figures:
+                check_output_dir(figures, "--figures", overwrite, "an earlier evaluation's figures")
+            model, ds = load_model_and_dataset(arch, weights, dataset, root, split, parse_data_options(data_opt),
+                                               strict_depth=strict_depth)
             cfg = OAccConfig(width_decode=width_decode, batch_size=batch_size)  # type: ignore[arg-type]
-            if as_json:
-                result = evaluate_oacc(model, ds, cfg, device=device)
-            else:
-                with Progress(transient=True) as bar:
-                    task = bar.add_task("evaluating", total=len(ds))
-                    result = evaluate_oacc(model, ds, cfg, device=device,
-                                           progress=lambda k: bar.update(task, completed=k))
-            fig_paths = []
-            if figures is not None and num_figures > 0:
-                from maqp.evaluation.figures import save_evaluation_figures
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DepthUnitsWarning)  # summed up in one line below
+                if as_json:
+                    result = evaluate_oacc(model, ds, cfg, device=device)
+                else:
+                    with Progress(transient=True) as bar:
+                        task = bar.add_task("evaluating", total=len(ds))
+                        result = evaluate_oacc(model, ds, cfg, device=device,
+                                               progress=lambda k: bar.update(task, completed=k))
+                fig_paths = []
+                if want_figures:
+                    from maqp.evaluation.figures import save_evaluation_figures
 
-                fig_paths = save_evaluation_figures(model, ds, result, figures, limit=num_figures)
+                    prepare_output_dir(figures, "--figures", overwrite, _is_figure, "an earlier evaluation's figures")
+                    fig_paths = save_evaluation_figures(model, ds, result, figures, limit=num_figures)
         except MaqpError as e:
             fail(str(e))
+        except OSError as e:
+            fail_os(e)
+        depth_warnings = dict(getattr(ds, "depth_warnings", {}) or {})
+        if depth_warnings:
+            first = next(iter(depth_warnings.values()))
+            typer.echo(f"warning: the depth of {len(depth_warnings)} of {len(ds)} item(s) does not look like metres "
+                       f"(first: {first}); their O-ACC is meaningless: convert the depth to metres, or pass "
+                       f"--strict-depth to refuse such items", err=True)
         if as_json:
             d = result.to_dict()
             d.update(arch=model.config.name, weights=str(weights), dataset=dataset, split=split,
-                     figures=[str(p) for p in fig_paths])
+                     figures=[str(p) for p in fig_paths], depth_warnings=len(depth_warnings))
             print_json(d)
         else:
             typer.echo(f"O-ACC {100 * result.o_acc:.1f} % ({result.successes}/{result.n}) "

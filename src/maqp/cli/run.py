@@ -9,6 +9,11 @@ Writes into ``--out``::
     summary.json        frames, status counts, median latency per stage, settings
 
 Headless by default; ``--show`` opens a matplotlib window when a display exists.
+
+An ``--out`` folder that is not empty is refused unless ``--overwrite``, which first removes the files of an earlier
+run (the names above, ``frames/NNNN.png``) and keeps anything else. Exit codes: 2 for bad arguments or input, 1 when
+output could not be written (an unwritable folder, a full disk: every frame whose PNG could not be written is
+counted in ``summary.json``'s ``write_errors``, and any such frame makes the exit code 1).
 """
 
 from __future__ import annotations
@@ -24,7 +29,8 @@ from typing import Any, Optional
 
 import typer
 
-from maqp.cli._common import MaqpError, fail, print_json
+from maqp.cli._common import (MaqpError, atomic_write_text, check_output_dir, fail, fail_os, prepare_output_dir,
+                              print_json, with_one_line_warnings)
 
 logger = logging.getLogger(__name__)
 
@@ -144,6 +150,14 @@ class _Window:
         self.plt.close(self.fig)
 
 
+#: what ``maqp run`` writes into ``--out`` (``--overwrite`` removes exactly these)
+RUN_OUTPUTS = ("frames", "results.jsonl", "summary.json", "video.mp4", "video.gif")
+
+
+def _is_run_output(p: Path) -> bool:
+    return p.name in RUN_OUTPUTS or (p.name.startswith((".summary.json.", ".video.")) and p.name.endswith(".tmp"))
+
+
 def _median_timings(lines: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     per: dict[str, list[float]] = {}
     for line in lines:
@@ -158,7 +172,9 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
                fps: float | None = None, echo: Any = None) -> dict[str, Any]:
     """Run ``pipe`` over ``source`` and write ``out`` (module docstring). Returns the summary dict.
 
-    A source error frame, or any exception while handling one frame, becomes a JSONL line and the loop goes on.
+    A source error frame, or any exception while handling one frame, becomes a JSONL line and the loop goes on. A
+    frame whose PNG cannot be written gets a ``write_error`` field (no partial PNG is left) and is counted in the
+    summary's ``write_errors``; a failing write of ``results.jsonl`` raises the OSError.
     """
     import numpy as np
     from PIL import Image
@@ -194,6 +210,7 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
         total = max_frames if total is None else min(total, max_frames)
 
     lines: list[dict[str, Any]] = []
+    write_errors: list[str] = []
     last_shape: tuple[int, int] = (480, 640)
     stopped = None
     prog_ctx: Any = None
@@ -242,14 +259,21 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
                     line.update({"status": f"loop_error: {type(e).__name__}: {e}", "ok": False, "grasp": None})
                     img = error_image(line["status"], last_shape, None, str(frame.name))
                 fpath = frames_dir / f"{count:04d}.png"
+                for target, write in ((fpath, lambda: Image.fromarray(img).save(fpath)),
+                                      (out / "video", lambda: sink is not None and sink.add(img, file=fpath))):
+                    try:
+                        write()
+                    except Exception as e:  # noqa: BLE001 - a full disk, a removed folder: counted, the loop goes on
+                        line["write_error"] = f"{type(e).__name__}: {e}"
+                        write_errors.append(f"{target}: {e.strerror if isinstance(e, OSError) and e.strerror else e}")
+                        if target == fpath:
+                            fpath.unlink(missing_ok=True)  # no partial PNG
+                        break
                 try:
-                    Image.fromarray(img).save(fpath)
-                    if sink is not None:
-                        sink.add(img, file=fpath)
                     if window is not None and not window.show(img):
                         window = None
                 except Exception as e:  # noqa: BLE001
-                    line["write_error"] = f"{type(e).__name__}: {e}"
+                    line["display_error"] = f"{type(e).__name__}: {e}"
                 line["loop_s"] = time.perf_counter() - t0
                 jf.write(json.dumps(line, allow_nan=False, default=_json_default) + "\n")
                 jf.flush()
@@ -279,6 +303,8 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
         "video": None if video_path is None else str(video_path),
         "video_backend": None if sink is None else sink.backend,
         "source_stopped": stopped,
+        "write_errors": len(write_errors),
+        "first_write_error": write_errors[0] if write_errors else None,
     }
     return summary
 
@@ -295,11 +321,15 @@ def _json_default(o: Any) -> Any:
 
 def register(app: typer.Typer) -> None:
     @app.command("run")
+    @with_one_line_warnings
     def run(
         weights: Path = typer.Option(..., "--weights", "-w", help="Grasp-network weights (.safetensors, or zoo:NAME)."),
         source: str = typer.Option(..., "--source", "-s",
                                    help="replay:DIR | realsense[:SERIAL] | realsense-bag:FILE | synthetic[:SEED]"),
-        out: Path = typer.Option(..., "--out", "-o", help="Output folder (frames/, results.jsonl, video)."),
+        out: Path = typer.Option(..., "--out", "-o", help="Output folder (frames/, results.jsonl, video); must be "
+                                                           "new or empty unless --overwrite."),
+        overwrite: bool = typer.Option(False, "--overwrite",
+                                       help="Reuse a non-empty --out: remove an earlier run's files there first."),
         arch: Optional[str] = typer.Option(None, "--arch", "-a", help="Architecture (default: from the weights)."),
         patch: Optional[Path] = typer.Option(None, "--patch", "-p", help="Patch pair (folder or .safetensors)."),
         segmenter: str = typer.Option("classical", "--segmenter", help=SEGMENTER_HELP),
@@ -355,6 +385,7 @@ def register(app: typer.Typer) -> None:
             weights = resolve_zoo_spec(weights)  # 'zoo:NAME' → the bundled / on-demand file
             if not weights.is_file():
                 raise MaqpError(f"--weights: no such file {weights}")
+            check_output_dir(Path(out), "--out", overwrite, "an earlier run")  # before any slow work
             if protection in ("maqp", "patch") and patch is None:
                 raise ConfigError(f"--protection {protection} needs --patch DIR (a patch pair trained with "
                                   "'maqp patch train'); use --protection zero for hand zeroing alone")
@@ -382,16 +413,20 @@ def register(app: typer.Typer) -> None:
                 raise ConfigError(f"--device {device}: CUDA is not available")
             pipe = SafeGraspPipeline(model, seg, pp, cfg, device=device)
             src = create_source(source, **_kv(source_opt, "--source-opt"))
+            prepare_output_dir(Path(out), "--out", overwrite, _is_run_output, "an earlier run")
             summary = run_stream(pipe, src, out, max_frames=max_frames, video=video, show=show, progress=progress,
                                  gt=gt, fps=fps)
             summary["settings"] = {"weights": str(weights), "arch": model.config.name, "patch": None if pp is None
                                    else str(patch), "source": source, "segmenter": segmenter,
                                    "device": device, "config": cfg.to_dict()}
-            (Path(out) / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default) + "\n")
+            atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1, default=_json_default) + "\n")
         except MaqpError as e:
             fail(str(e))
+        except OSError as e:
+            fail_os(e)
         if as_json:
             print_json(summary)
+            _exit_on_write_errors(summary, out)
             return
         typer.echo(f"{summary['frames']} frames, {summary['grasps']} with a grasp -> {summary['results']}")
         typer.echo("statuses: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["statuses"].items())))
@@ -402,3 +437,12 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"video: {summary['video']} ({summary['video_backend']})")
         if summary["source_stopped"]:
             typer.echo(f"warning: the source stopped early: {summary['source_stopped']}", err=True)
+        _exit_on_write_errors(summary, out)
+
+
+def _exit_on_write_errors(summary: dict[str, Any], out: Path) -> None:
+    """Exit 1 when frames of the run could not be written (a full disk must not look like success)."""
+    n = int(summary.get("write_errors") or 0)
+    if n:
+        fail(f"{n} of {summary['frames']} frame image(s) could not be written under {Path(out) / 'frames'} "
+             f"(first: {summary['first_write_error']}); the output is incomplete", code=1)

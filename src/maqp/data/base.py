@@ -189,7 +189,7 @@ class GraspDataset(torch.utils.data.Dataset):
         if problem is not None:
             msg = f"{self.describe_item(i, 'depth')}: {problem}"
             if self.config.strict_depth:
-                raise DataError(f"{msg} (refused: strict depth checking is on)")
+                raise DataError(f"{msg} (refused: --strict-depth / DataConfig.strict_depth is on)")
             if not self.depth_warnings:
                 warnings.warn(f"{msg}; depth is expected in metres (strict depth checking refuses such items)",
                               DepthUnitsWarning, stacklevel=3)
@@ -199,7 +199,7 @@ class GraspDataset(torch.utils.data.Dataset):
             try:
                 depth = inpaint_missing(depth, missing)
             except DataError as e:
-                raise DataError(f"{self.name} item {i} ({self.item_id(i)}): {e}") from None
+                raise DataError(f"{self.describe_item(i, 'depth')}: {e}") from None
         return depth
 
     def __getitem__(self, i: int) -> dict[str, Any]:

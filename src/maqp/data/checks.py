@@ -85,8 +85,9 @@ def read_pil_image(path: str | os.PathLike, what: str, modes: tuple[str, ...] | 
                 arr = np.asarray(im.convert(convert) if convert is not None and mode != convert else im)
     except DataError:
         raise
-    except Image.DecompressionBombError as e:  # pragma: no cover - refused above by check_image_size
-        raise DataError(f"{what} {p} is too large to decode: {e}") from None
+    except Image.DecompressionBombError as e:  # PIL's own check (over 2x its limit) already fires in Image.open
+        raise DataError(f"{what} {p} is larger than the {MAX_IMAGE_PIXELS / 1e6:.0f} Mpx limit of maqp's loaders "
+                        f"({_short(e)}): refused without decoding it") from None
     except Exception as e:  # noqa: BLE001 - PIL raises many types (OSError, SyntaxError, zlib.error, ...) on bad files
         raise DataError(f"cannot read {what} {p} (corrupt, truncated or not an image): {_short(e)}") from None
     return arr, mode
@@ -102,7 +103,7 @@ def read_tiff_array(path: str | os.PathLike, what: str) -> np.ndarray:
     try:
         with tifffile.TiffFile(str(p)) as tf:
             if not tf.series:
-                raise DataError(f"cannot read {what} {p}: the TIFF holds no image")
+                raise DataError(f"cannot read {what} {p} (corrupt, truncated or not a TIFF): it holds no image")
             shape = tuple(int(v) for v in tf.series[0].shape)
             _check_array_size(shape, p, what)
             arr = tf.series[0].asarray()
