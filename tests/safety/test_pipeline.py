@@ -567,3 +567,53 @@ def test_clearance_rejects_grasps_near_the_hand_in_3d():
 def test_clearance_must_be_a_positive_distance(bad):
     with pytest.raises(ConfigError, match="clearance_m"):
         SafeGraspConfig(clearance_m=bad)
+
+
+# --------------------------------------------------------------------------------------------- bad-frame corpus
+
+def _bad_frames():
+    """(id, rgb, depth, crop, expected status prefix) — the standing corpus of bad frames (issue 21 item 5)."""
+    rgb, depth = frame()
+    out = []
+    d = depth.copy()
+    d[:] = np.nan
+    out.append(("all_nan", rgb, d, "center", "invalid_frame: no valid depth"))
+    d = depth.copy()
+    d[:] = np.inf
+    out.append(("all_inf", rgb, d, "center", "invalid_frame: no valid depth"))
+    out.append(("all_negative", rgb, -depth, "center", "invalid_frame: no valid depth"))
+    out.append(("all_1e30", rgb, np.full_like(depth, 1e30), "center", "invalid_frame: no valid depth"))
+    out.append(("millimetres", rgb, depth * 1000.0, "center", "invalid_frame: median valid depth"))
+    out.append(("rgb_smaller", rgb[:-1], depth, "center", "invalid_frame: size mismatch"))
+    out.append(("depth_transposed", rgb, np.ascontiguousarray(depth.T), "center", "invalid_frame: size mismatch"))
+    out.append(("one_by_one_center", rgb[:1, :1], depth[:1, :1], "center", "invalid_frame"))
+    out.append(("one_by_one_resize", rgb[:1, :1], depth[:1, :1], "resize", "ok"))
+    out.append(("rgba", np.zeros((H, W, 4), np.uint8), depth, "center", "invalid_frame"))
+    out.append(("empty", np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), np.float32), "center", "invalid_frame"))
+    out.append(("float64_depth", rgb, depth.astype(np.float64), "center", "ok"))
+    return out
+
+
+@pytest.mark.parametrize("case", _bad_frames(), ids=lambda c: c[0])
+@pytest.mark.parametrize("protection", ["zero", "maqp"])
+def test_bad_frame_corpus(case, protection):
+    _, rgb, depth, crop, expect = case
+    seg = seg_of(np.zeros(depth.shape, bool)) if isinstance(depth, np.ndarray) and depth.ndim == 2 else None
+    r = make(protection, seg or seg_of(EMPTY), crop=crop)(rgb, depth, None)
+    assert r.status.startswith(expect), r.status
+    assert (r.grasp is not None) == (expect == "ok")
+
+
+def test_huge_frame_costs_only_its_crop():
+    """A 4000×6000 frame with a hand: a grasp, off the hand, in bounded time (the crop is what the network sees)."""
+    h, w = 4000, 6000
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    depth = np.full((h, w), 0.5, np.float32)
+    hand = np.zeros((h, w), bool)
+    hand[h // 2 - 20:h // 2 - 5, w // 2 - 10:w // 2 + 10] = True
+    t = time.perf_counter()
+    r = make("maqp", seg_of(hand))(rgb, depth, None)
+    dt = time.perf_counter() - t
+    assert r.status == "ok" and not r.suppress_mask[r.grasp.row, r.grasp.col]
+    assert dt < 30.0  # measured ~1 s here; a generous bound that still catches an O(H·W) blow-up per candidate

@@ -58,8 +58,13 @@ Documented behaviour of the bad-input cases
 * **Empty hand mask** → the plain (clean) prediction, ``status 'ok'`` with ``flags['no_hand'] = True`` (a hand that
   is in the frame but outside the crop: ``flags['hand_outside_crop'] = True``); no patch, no GLMBS, ρ = None.
 * **Mask covering the whole crop** → no grasp, ``'hand_covers_frame'``.
-* **NaN / ±inf / negative depth** → set to 0 (no reading), counted in ``flags['invalid_depth_px']``, then filled
-  like any hole; a frame without a single valid depth reading → ``'invalid_frame: ...'``.
+* **NaN / ±inf / negative depth, or readings above 10 km** (``maqp.data.checks.MAX_DEPTH_M``) → set to 0 (no
+  reading), counted in ``flags['invalid_depth_px']``, then filled like any hole; a frame without a single valid depth
+  reading → ``'invalid_frame: ...'``; depth whose median valid reading exceeds 20 m (millimetres passed as metres)
+  → ``'invalid_frame: ... looks like millimetres ...'``.
+* **Frame sizes**: a 1×1 frame is too small for ``crop='center'`` (``'invalid_frame'``) and is upsampled by
+  ``crop='resize'`` (``flags['upsampled']``); a huge frame costs only its crop (the network input) plus an O(H·W)
+  pass of validation and, with a hand, one dilation of the mask.
 * **Missing intrinsics** (None, or intrinsics of another image size) → the grasp pixel, angle, width and depth are
   given, but ``point_m`` and ``width_m`` are None, with ``flags['no_intrinsics'] = True`` (and
   ``flags['intrinsics_mismatch']`` naming the sizes for the second case). The depth-range check still applies.
@@ -647,15 +652,26 @@ class SafeGraspPipeline:
             return
         h, w = depth.shape
         res.frame_shape = (int(h), int(w))
-        d = np.array(depth, dtype=np.float32, copy=True)
-        bad = ~np.isfinite(d) | (d < 0)
+        from maqp.data.checks import MAX_DEPTH_M, MM_MEDIAN_M
+
+        with np.errstate(over="ignore", invalid="ignore"):
+            d = np.array(depth, dtype=np.float32, copy=True)
+            bad = ~np.isfinite(d) | (d < 0) | (d > MAX_DEPTH_M)  # 1e30 is no reading, not a far one
         n_bad = int(np.count_nonzero(bad))
         if n_bad:
             d[bad] = 0.0
         flags["invalid_depth_px"] = n_bad
-        if self.uses_depth and not (d > 0).any():
+        valid = d > 0
+        if self.uses_depth and not valid.any():
             res.fail("invalid_frame: no valid depth reading in the frame (all 0 / NaN / inf)")
             return
+        if valid.any():
+            v = d[valid]
+            med = float(np.median(v[:: max(v.size // 20_000, 1)]))
+            if med > MM_MEDIAN_M:
+                res.fail(f"invalid_frame: median valid depth {med:.4g} m looks like millimetres; the pipeline takes "
+                         "metres (multiply a z16 frame by its depth scale, e.g. 0.001)")
+                return
         intr: Intrinsics | None = None
         if intrinsics is None:
             flags["no_intrinsics"] = True
