@@ -389,7 +389,7 @@ def test_evaluate_figures_folder_rule(tmp_path, tiny_weights):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     r = evaluate(tiny_weights, root, "--figures", str(blocker / "figs"))
-    assert r.exit_code in (1, 2), r.output
+    assert r.exit_code == 1, r.output
     assert str(blocker) in one_error_line(r.output)
 
 

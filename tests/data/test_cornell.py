@@ -161,6 +161,25 @@ def test_generate_cornell_depth(tmp_path):
         generate_cornell_depth(tmp_path / "e")
 
 
+
+@pytest.mark.parametrize("exc", [OSError(28, "No space left on device"), KeyboardInterrupt()])
+def test_generate_cornell_depth_failed_write_leaves_no_temporary_file(tmp_path, monkeypatch, exc):
+    (tmp_path / "01").mkdir()
+    _write_pcd(tmp_path / "01" / "pcd0100.txt", [(1.0, 2.0, 700.0, i) for i in range(20)])
+    real = tifffile.imwrite
+
+    def failing(fh, data, **kw):
+        real(fh, data, **kw)  # some bytes reach the temporary file, then the disk is full / the user interrupts
+        raise exc
+
+    monkeypatch.setattr(tifffile, "imwrite", failing)
+    with pytest.raises(DataError if isinstance(exc, OSError) else KeyboardInterrupt) as ei:
+        generate_cornell_depth(tmp_path, shape=(4, 5))
+    if isinstance(exc, OSError):
+        assert "pcd0100d.tiff" in str(ei.value) and "No space left" in str(ei.value)
+    assert sorted(p.name for p in (tmp_path / "01").iterdir()) == ["pcd0100.txt"]
+
+
 # ------------------------------------------------------------------ the real folder
 @pytest.fixture(scope="module")
 def real(shared):

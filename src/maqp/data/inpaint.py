@@ -15,12 +15,13 @@ principle) and takes ~0.1-0.2 s for a 640×480 image with 20 % missing pixels. `
 inpaint_biharmonic`` was rejected: several times slower on images with many holes and it can overshoot.
 
 **Bounded cost.** The direct solve grows much faster than linearly with the size of one connected hole: a 640×480
-image with a single valid pixel (one 307 199-pixel hole) took 77 s and 814 MB. So each 4-connected hole larger than
+image with a single valid pixel (one 307 199-pixel hole) took 3.6-4.8 s and ~670 MB peak memory on the 2-core
+development machine (77 s and 814 MB in the report that found it). So each 4-connected hole larger than
 :data:`MAX_HARMONIC_HOLE` pixels (65 536, a 256×256 block: ~0.3 s), and every hole when the holes together exceed
 :data:`MAX_HARMONIC_TOTAL` pixels, is filled with the **nearest valid pixel** instead (exact Euclidean nearest, via
 ``scipy.ndimage.distance_transform_edt``: milliseconds, and it also stays within the range of the known values).
 Smaller holes keep the harmonic fill, so the usual sensor holes are filled exactly as before. A 640×480 depth with
-one valid pixel now fills in ~0.02 s (tested: under a second).
+one valid pixel now fills in 0.03-0.05 s, about 11 MB (tested: under a second).
 """
 
 from __future__ import annotations
