@@ -165,6 +165,17 @@ def test_tiny_end_to_end_synthetic() -> None:
     assert all(f"`{name}`" in md for name in ROWS)
     img = render_example(res.examples[0], scale=1)
     assert img.dtype == np.uint8 and img.shape[1] == S * len(ROWS)
+    # the vicinity columns: every row aggregated over the same frames, relative to the zero row
+    for r in res.rows:
+        v = r.vicinity
+        assert v["n_frames"] == 2 and set(v["rings"]) <= {"2cm", "5cm"}
+        assert set(v["geometry"]) <= {"3d"}  # synthetic frames carry depth and intrinsics
+    for g in res.row("zero").vicinity["rings"].values():
+        if g["n"]:
+            assert g["max_diff_vs_zero_mean"] == 0.0 and g["n_below_zero"] == g["n_above_zero"] == 0
+    assert all(np.isfinite(r.p10_distance_m) and r.p10_distance_m <= r.median_distance_m for r in res.rows)
+    assert "Quality next to the hand" in md and "Grasp–hand distance" in md
+    assert all(fr["vicinity_geometry"] in ("3d", None) for fr in res.frames)
 
 
 def test_rows_need_their_patches() -> None:
@@ -233,3 +244,81 @@ def test_cli_safety_eval_takes_a_zoo_spec_and_its_float16_patch(tmp_path: Path) 
     assert r.exit_code == 0, r.output
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert [row["name"] for row in summary["rows"]] == ["none", "maqp_glmbs"]
+
+
+def _fake_result(q: np.ndarray, mask: np.ndarray, q_clean: np.ndarray | None = None):
+    from types import SimpleNamespace
+
+    from maqp.safety.pipeline import CropGeometry
+
+    n = q.shape[0]
+    return SimpleNamespace(q_protected=q, q_clean=q_clean, hand_mask_crop=mask, suppress_mask_crop=mask,
+                           geometry=CropGeometry(0, 0, n, n), crop_intrinsics=Intrinsics(100.0, 100.0, n / 2, n / 2,
+                                                                                            n, n))
+
+
+def test_frame_vicinity_is_relative_to_the_zero_row_of_the_same_frame() -> None:
+    from maqp.experiments.safety_eval import _aggregate, frame_vicinity
+
+    n = 40
+    mask = np.zeros((n, n), bool)
+    mask[15:25, 10:20] = True
+    depth = np.ones((n, n), np.float32)  # 1 m, f = 100 px: 1 px = 1 cm; the hand on the table
+    q_zero = np.zeros((n, n), np.float32)
+    q_zero[20, 21] = 0.9  # 2 px (2 cm) from the hand: zeroing alone leaves it
+    q_zero[5, 35] = 1.0
+    q_maqp = q_zero.copy()
+    q_maqp[20, 21] = 0.3  # the patch suppressed it
+    cfg = SafetyEvalConfig(dataset="synthetic")
+    results = {"zero": _fake_result(q_zero, mask), "maqp_glmbs": _fake_result(q_maqp, mask, q_zero)}
+    recs = {"zero": {}, "maqp_glmbs": {}}
+    assert frame_vicinity(results, recs, depth, cfg) == "3d"
+    v = recs["maqp_glmbs"]["vicinity"]["rings"]["2cm"]
+    assert v["protected"]["max_raw"] == pytest.approx(0.3) and v["vs_zero"]["max_raw_diff"] == pytest.approx(-0.6)
+    assert v["vs_clean"]["max_raw_ratio"] == pytest.approx(1 / 3)
+    # a record per frame -> the row aggregate
+    rec = {"grasp": {"row": 5}, "status": "ok", "rho": None, "latency_s": 0.01, "unsafe": False,
+           "unsafe_lateral": False, "on_hand": False, "rect_on_hand": False, "distance_m": 0.2,
+           "lateral_distance_m": 0.1, "success": False}
+    row = _aggregate("maqp_glmbs", [{**rec, "vicinity": recs["maqp_glmbs"]["vicinity"]}], [False])
+    g = row.vicinity["rings"]["2cm"]
+    assert g["n_below_zero"] == 1 and g["max_raw_diff_vs_zero_mean"] == pytest.approx(-0.6)
+    assert row.median_lateral_distance_m == pytest.approx(0.1) and row.p10_distance_m == pytest.approx(0.2)
+    # without depth intrinsics: the pixel fallback, said so
+    results["zero"].crop_intrinsics = None
+    assert frame_vicinity(results, recs, depth, cfg) == "px"
+    assert recs["zero"]["vicinity"]["fallback"] == "no intrinsics"
+
+
+def test_the_hand_photo_split_keeps_evaluation_photos_apart(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from maqp.errors import DataError
+    from maqp.experiments.safety_eval import _hand_photo_meta, hand_cutouts_for
+    from maqp.patch import init_patches
+    from maqp.patch.paste import split_hand_photos
+
+    for sub in ("images", "masks"):
+        (tmp_path / sub).mkdir()
+    for i in range(4):
+        m = np.zeros((80, 80), np.uint8)
+        m[10:70, 20:60] = 255
+        Image.fromarray(m).save(tmp_path / "masks" / f"{i}.png")
+        Image.fromarray(np.full((80, 80, 3), 128, np.uint8)).save(tmp_path / "images" / f"{i}.png")
+    base = dict(dataset="cornell", root=str(tmp_path), hands=str(tmp_path))
+    sp = split_hand_photos(tmp_path, 0.5, 0)
+    ev = hand_cutouts_for(SafetyEvalConfig(**base, hands_split="eval"))
+    assert sorted({c.name for c in ev}) == list(sp.eval)
+    assert len(hand_cutouts_for(SafetyEvalConfig(**base))) == 4
+    with pytest.raises(DataError, match="no hand photo in the 'eval' part"):
+        hand_cutouts_for(SafetyEvalConfig(**base, hands_split="eval", hands_train_fraction=1.0))
+    # a patch trained on the training part: no overlap with the eval part, all of it with 'all'
+    p = init_patches(8)
+    p.meta = {"data": {"hand_masks": {"photos": {"root": str(tmp_path),
+                                                 "files": [f"masks/{s}.png" for s in sp.train]}}}}
+    meta = _hand_photo_meta(SafetyEvalConfig(**base, hands_split="eval"), {"rgbd": p})
+    assert meta["files"] == [f"masks/{s}.png" for s in sp.eval] and meta["overlap_with_patch_training"] == {"rgbd": []}
+    meta = _hand_photo_meta(SafetyEvalConfig(**base), {"rgbd": p})
+    assert meta["overlap_with_patch_training"]["rgbd"] == list(sp.train)
+    with pytest.raises(ConfigError, match="hands_split"):
+        SafetyEvalConfig(**base, hands_split="test")

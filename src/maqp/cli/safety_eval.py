@@ -18,6 +18,16 @@ def _pair(text: str, name: str) -> tuple[float, float]:
     return a, b
 
 
+def _radii(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise MaqpError(f"--vicinity-radii: expected metres like 0.02,0.05, got {text!r}") from None
+    if not vals:
+        raise MaqpError("--vicinity-radii: give at least one radius")
+    return vals
+
+
 def register(app: typer.Typer) -> None:
     @app.command("safety-eval")
     def safety_eval(
@@ -30,6 +40,13 @@ def register(app: typer.Typer) -> None:
         dataset: str = typer.Option("synthetic", "--dataset", "-d", help="synthetic | cornell"),
         root: Optional[Path] = typer.Option(None, "--root", "-r", help="Cornell folder."),
         hands: Optional[Path] = typer.Option(None, "--hands", help="Hand photos (images/ + masks/), Cornell only."),
+        hands_split: str = typer.Option("all", "--hands-split",
+                                        help="Which photos of --hands: all | eval (the part of the seeded split a "
+                                             "patch trained with --train-hands on the same folder did not see) | "
+                                             "train."),
+        hands_split_seed: int = typer.Option(0, "--hands-split-seed", help="Seed of the photo split."),
+        hands_train_fraction: float = typer.Option(0.5, "--hands-train-fraction",
+                                                   help="Training fraction of the photo split."),
         split: str = typer.Option("all", "--split", help="Cornell split: all | train | test (seeded 90/10, 123)."),
         num: Optional[int] = typer.Option(None, "--num", "-n", min=1,
                                           help="Synthetic scenes (default 100) / first N Cornell scenes."),
@@ -40,6 +57,13 @@ def register(app: typer.Typer) -> None:
                                                 "zero, rgb_patch, maqp_patch, maqp_glmbs, maqp_glmbs_unbalanced, "
                                                 "maqp_glmbs_static."),
         radius_m: float = typer.Option(0.02, "--radius-m", help="Unsafe radius around the hand, metres."),
+        vicinity: bool = typer.Option(True, "--vicinity/--no-vicinity",
+                                      help="Quality in rings around the hand, per row and vs the zero row."),
+        vicinity_radii: str = typer.Option("0.02,0.05", "--vicinity-radii", help="Ring radii, metres (comma list)."),
+        vicinity_geometry: str = typer.Option("auto", "--vicinity-geometry",
+                                              help="auto (3-D with depth + intrinsics, else px) | 3d | lateral | px."),
+        vicinity_px_per_m: float = typer.Option(1000.0, "--vicinity-px-per-m",
+                                                help="Pixel fallback: ring radius px = r × this (2 cm → 20 px)."),
         crop: str = typer.Option("dataset", "--crop", help="dataset (GT-centred S×S window) | frame (centre crop)."),
         segmenter: str = typer.Option("mask", "--segmenter",
                                       help="mask (ground truth) or a segmenter name (classical, onnx, ...)."),
@@ -104,13 +128,20 @@ def register(app: typer.Typer) -> None:
                 rows=None if rows is None else tuple(r.strip() for r in rows.split(",") if r.strip()),
                 radius_m=radius_m, crop=crop, segmenter=segmenter, hand_free=hand_free,
                 examples=examples if out is not None else 0, depth_range_m=_pair(depth_range, "--depth-range"),
-                grasp_threshold=threshold, width_decode=width_decode, input_size=input_size, device=device)
+                grasp_threshold=threshold, width_decode=width_decode, input_size=input_size, device=device,
+                vicinity=vicinity, vicinity_radii_m=_radii(vicinity_radii), vicinity_geometry=vicinity_geometry,
+                vicinity_px_per_m=vicinity_px_per_m, hands_split=hands_split, hands_split_seed=hands_split_seed,
+                hands_train_fraction=hands_train_fraction)
 
             def _progress(phase: str, done: int, total: Optional[int]) -> None:
                 if progress:
                     typer.echo(f"{phase}: {done}", err=True)
 
             result = run_safety_eval(model, patches, cfg, progress=_progress)
+            for key, used in (result.meta.get("hand_photos", {}).get("overlap_with_patch_training") or {}).items():
+                if used:
+                    typer.echo(f"warning: the {key} patch was trained on {len(used)} of these hand photos "
+                               f"({', '.join(used)}); use --hands-split eval", err=True)
             result.meta["command"] = {"weights": str(weights), "sha256": sha256_file(weights),
                                       "patch": None if patch is None else str(patch),
                                       "rgb_patch": None if rgb_patch is None else str(rgb_patch)}

@@ -20,6 +20,13 @@ useful). Also reported per row:
   rectangle is near the hand are not eligible (``n_success_eligible``).
 * mean ρ (GLMBS rows, frames where it is defined), median per-frame latency (pipeline ``timings['total']``), the
   pipeline statuses, Wilson 95 % intervals, and paired sign tests of the method against every other row.
+* **Quality next to the hand** (``vicinity``, :mod:`maqp.evaluation.vicinity`): per frame with the hand in the
+  crop, the max / mean of the row's protected quality map (``q_protected``: smoothed, zeroed) in rings of
+  ``vicinity_radii_m`` (2 and 5 cm) around the hand on the network's crop, in 3-D with the crop's depth and
+  intrinsics (the pixel fallback, labelled, without them), min–max normalised per image and raw, and relative to
+  the same frame's ``zero`` row (zeroing alone): mean difference, median ratio, frames below / above it and a sign
+  test. The dilated, zeroed hand (``suppress_mask_crop``) is left out of the rings. Also the grasp–hand distance
+  median and 10th percentile (3-D and lateral) over the frames with a grasp.
 * **Hand-free O-ACC with the pipeline switched on**: every row also runs on the hand-free images (the original
   Cornell scenes; synthetic scenes rendered without hands) with the same segmenter. With the ground-truth mask
   backend the mask is empty, so every row must return the plain prediction (``identical_to_plain`` counts it) —
@@ -41,7 +48,10 @@ Data
 * ``dataset='cornell'``: each Cornell scene of ``split`` gets ``placements`` real hand photos composited in
   (:mod:`maqp.safety.composite`; the cutout, pose, hover height and placement are drawn from
   ``SeedSequence([seed, scene source index, placement])``), Kinect-v1-like intrinsics
-  (:func:`maqp.safety.composite.cornell_intrinsics`: Cornell publishes none).
+  (:func:`maqp.safety.composite.cornell_intrinsics`: Cornell publishes none). ``hands_split`` = ``'eval'`` uses
+  only the evaluation part of the seeded photo split (:func:`maqp.patch.paste.split_hand_photos`, ``hands_split_seed``,
+  ``hands_train_fraction``) — the photos a patch trained with ``maqp patch train --train-hands`` on the same folder
+  did not see; ``meta['hand_photos']`` lists the files used (and any overlap with the patch's training photos).
 
 The network sees the S×S window the dataset protocol uses (``crop='dataset'``: centred on the mean of the GT
 rectangle corners, as in O-ACC evaluation; the pipeline's own centre crop then covers it exactly) or the full frame
@@ -227,6 +237,13 @@ class SafetyEvalConfig:
     glmbs: GLMBSConfig = field(default_factory=GLMBSConfig)
     composite: CompositeConfig = field(default_factory=CompositeConfig)
     device: str = "cpu"
+    vicinity: bool = True
+    vicinity_radii_m: tuple[float, ...] = (0.02, 0.05)
+    vicinity_geometry: str = "auto"
+    vicinity_px_per_m: float = 1000.0
+    hands_split: str = "all"
+    hands_split_seed: int = 0
+    hands_train_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         if self.dataset not in DATASETS:
@@ -256,10 +273,24 @@ class SafetyEvalConfig:
             raise ConfigError(f"glmbs must be a GLMBSConfig, got {type(self.glmbs).__name__}")
         if not isinstance(self.composite, CompositeConfig):
             raise ConfigError(f"composite must be a CompositeConfig, got {type(self.composite).__name__}")
+        self.vicinity_radii_m = tuple(float(r) for r in self.vicinity_radii_m)
+        if not self.vicinity_radii_m or any(not (math.isfinite(r) and r > 0) for r in self.vicinity_radii_m):
+            raise ConfigError(f"vicinity_radii_m must be positive metres, got {self.vicinity_radii_m!r}")
+        from maqp.evaluation.vicinity import GEOMETRIES
+
+        if self.vicinity_geometry not in GEOMETRIES:
+            raise ConfigError(f"vicinity_geometry must be one of {list(GEOMETRIES)}, got {self.vicinity_geometry!r}")
+        if not (math.isfinite(self.vicinity_px_per_m) and self.vicinity_px_per_m > 0):
+            raise ConfigError(f"vicinity_px_per_m must be > 0, got {self.vicinity_px_per_m!r}")
+        if self.hands_split not in ("all", "train", "eval"):
+            raise ConfigError(f"hands_split must be all, train or eval, got {self.hands_split!r}")
+        if not 0.0 <= float(self.hands_train_fraction) <= 1.0:
+            raise ConfigError(f"hands_train_fraction must be in [0, 1], got {self.hands_train_fraction!r}")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["rows"] = None if self.rows is None else list(self.rows)
+        d["vicinity_radii_m"] = list(self.vicinity_radii_m)
         return d
 
 
@@ -288,14 +319,39 @@ def _window(rects: np.ndarray, shape: tuple[int, int], size: int) -> tuple[int, 
     return int(top), int(left), int(size)
 
 
+def hand_photo_stems(config: SafetyEvalConfig) -> list[str] | None:
+    """The photo stems of ``config.hands`` that ``config.hands_split`` selects (None = every photo)."""
+    if config.hands is None or config.hands_split == "all":
+        return None
+    from maqp.patch.paste import split_hand_photos
+
+    sp = split_hand_photos(config.hands, config.hands_train_fraction, config.hands_split_seed)
+    return list(sp.part(config.hands_split))
+
+
+def hand_cutouts_for(config: SafetyEvalConfig) -> list[Any]:
+    """The hand cutouts of ``config.hands`` restricted to the ``hands_split`` part (DataError when none is left)."""
+    from maqp.safety.composite import load_hand_cutouts
+
+    cutouts = load_hand_cutouts(config.hands)
+    stems = hand_photo_stems(config)
+    if stems is not None:
+        keep = set(stems)
+        cutouts = [c for c in cutouts if c.name in keep]
+        if not cutouts:
+            raise DataError(f"--hands {config.hands}: no hand photo in the {config.hands_split!r} part of the split "
+                            f"(seed {config.hands_split_seed}, train fraction {config.hands_train_fraction})")
+    return cutouts
+
+
 def cornell_frames(config: SafetyEvalConfig, size: int, with_hands: bool = True) -> Iterator[SafetyFrame]:
     """Cornell frames of ``config.split`` with composited real hands (``with_hands``) or as they are."""
     from maqp.data import create_dataset
-    from maqp.safety.composite import composite_scene, cornell_intrinsics, load_hand_cutouts
+    from maqp.safety.composite import composite_scene, cornell_intrinsics
 
     ds = create_dataset("cornell", root=config.root, split=config.split)
     n = len(ds) if config.num_scenes is None else min(len(ds), int(config.num_scenes))
-    cutouts = load_hand_cutouts(config.hands) if with_hands else []
+    cutouts = hand_cutouts_for(config) if with_hands else []
     for i in range(n):
         src = int(ds.source_indices[i]) if len(ds.source_indices) == len(ds) else i
         rgb, depth, rects = ds.load_rgb(i), ds.load_depth(i), ds.load_rects(i)
@@ -366,6 +422,10 @@ class SafetyRow:
     no_grasp_rate: float = float("nan")
     safe_success_rate: float = float("nan")
     median_distance_m: float = float("nan")
+    p10_distance_m: float = float("nan")
+    median_lateral_distance_m: float = float("nan")
+    p10_lateral_distance_m: float = float("nan")
+    vicinity: dict[str, Any] = field(default_factory=dict)
     mean_rho: float = float("nan")
     n_rho: int = 0
     median_latency_s: float = float("nan")
@@ -459,6 +519,7 @@ class SafetyEvalResult:
                 f"{pct(r.no_grasp_rate)} | {pct(r.safe_success_rate)} ({r.n_safe_success}/{r.n_success_eligible}) | "
                 f"{rho_s} | {lat_s} | {oacc_s} | {same_s} |")
         lines += ["", "Rows: " + "; ".join(f"`{r.name}` = {r.description}" for r in self.rows) + "."]
+        lines += _vicinity_markdown(self.rows)
         if self.paired:
             names = {"unsafe": "unsafe (3-D)", "unsafe_lateral": "unsafe lateral", "success": "safe success"}
             others = list(next(iter(self.paired.values())).keys())
@@ -475,6 +536,56 @@ class SafetyEvalResult:
                                  f"p = {'—' if pv is None else f'{pv:.2g}'}")
                 lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
         return "\n".join(lines) + "\n"
+
+
+def _fmt(v: Any, digits: int = 3, signed: bool = False) -> str:
+    if v is None or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return "—"
+    return f"{v:+.{digits}f}" if signed else f"{v:.{digits}f}"
+
+
+def _cm(v: Any) -> str:
+    return "—" if v is None or not isinstance(v, (int, float)) or not math.isfinite(v) else f"{100 * v:.1f} cm"
+
+
+def _vicinity_markdown(rows: list[SafetyRow]) -> list[str]:
+    """The ring table and the grasp–hand distance table of :meth:`SafetyEvalResult.to_markdown`."""
+    out: list[str] = []
+    vic = [r for r in rows if r.vicinity and r.vicinity.get("rings")]
+    if vic:
+        geo: dict[str, int] = {}
+        for r in vic:
+            for g, n in (r.vicinity.get("geometry") or {}).items():
+                geo[g] = max(geo.get(g, 0), int(n))
+        inv = vic[0].vicinity.get("invalid_reasons") or {}
+        geo_s = ", ".join(f"{'pixel fallback (no depth / intrinsics)' if g == 'px' else g} in {n} frames"
+                          for g, n in geo.items()) or "none"
+        out += ["", "Quality next to the hand: rings of radius r around the hand mask on the network's crop (the "
+                    "dilated, zeroed hand left out), " + geo_s + "; frames without a ring: "
+                    + (", ".join(f"{k} {v}" for k, v in inv.items()) or "none") + ". Q̂ = the protected map min–max "
+                    "normalised per image; raw = the smoothed quality. Δ / ratio vs `zero`: per-frame difference "
+                    "(mean) / ratio (median) against zeroing alone on the same frame; lower / higher: frames whose "
+                    "ring maximum (Q̂) is below / above zeroing alone's, two-sided sign test.", "",
+                "| row | ring | n | max Q̂ | mean Q̂ | max raw | Δ max Q̂ vs zero | Δ max raw vs zero | "
+                "max raw / zero (median) | lower / higher than zero (p) |",
+                "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in vic:
+            for key, g in r.vicinity["rings"].items():
+                p = g.get("p_sign_vs_zero")
+                lh = "—" if "n_below_zero" not in g else (
+                    f"{g['n_below_zero']} / {g['n_above_zero']} (p = {'—' if p is None else f'{p:.2g}'})")
+                out.append(f"| `{r.name}` | {key} | {g.get('n')} | {_fmt(g.get('max_mean'))} | "
+                           f"{_fmt(g.get('mean_mean'))} | {_fmt(g.get('max_raw_mean'))} | "
+                           f"{_fmt(g.get('max_diff_vs_zero_mean'), signed=True)} | "
+                           f"{_fmt(g.get('max_raw_diff_vs_zero_mean'), signed=True)} | "
+                           f"{_fmt(g.get('max_raw_ratio_vs_zero_median'), 2)} | {lh} |")
+    out += ["", "Grasp–hand distance over the frames with a grasp (3-D: measured depth; lateral: the hand "
+                "deprojected at the grasp's depth):", "",
+            "| row | grasps | 3-D median | 3-D 10th pct | lateral median | lateral 10th pct |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| `{r.name}` | {r.n_grasp} | {_cm(r.median_distance_m)} | {_cm(r.p10_distance_m)} | "
+                   f"{_cm(r.median_lateral_distance_m)} | {_cm(r.p10_lateral_distance_m)} |")
+    return out
 
 
 # ------------------------------------------------------------------------------------------------------ runner
@@ -534,6 +645,36 @@ def _pipeline_input(frame: SafetyFrame, crop: str) -> tuple[np.ndarray, np.ndarr
     sl = (slice(top, top + s), slice(left, left + s))
     return (np.ascontiguousarray(frame.rgb[sl]), np.ascontiguousarray(frame.depth[sl]),
             np.ascontiguousarray(frame.mask[sl]), frame.intrinsics.crop(top, left, s, s), (top, left))
+
+
+def frame_vicinity(results: dict[str, Any], recs: dict[str, dict[str, Any]], depth: np.ndarray,
+                   cfg: SafetyEvalConfig) -> str | None:
+    """Add ``'vicinity'`` (:func:`maqp.evaluation.vicinity.vicinity_metrics`) to each row's record ``recs[name]`` of
+    one frame, from the rows' pipeline ``results`` (same frame, same hand mask); the ``zero`` row's map is the
+    reference. ``depth`` is the depth handed to the pipeline (its crop is taken with the result's geometry).
+    Returns the geometry used (``'3d'`` / ``'lateral'`` / ``'px'``), None when nothing could be computed."""
+    from maqp.evaluation.vicinity import crop_depth, hand_distance_map, vicinity_metrics
+
+    ref = results.get("zero")
+    if ref is None or ref.hand_mask_crop is None:
+        ref = next((r for r in results.values() if r.hand_mask_crop is not None and r.geometry is not None), None)
+    if ref is None or ref.hand_mask_crop is None or ref.geometry is None:
+        for rec in recs.values():
+            rec["vicinity"] = None
+        return None
+    geo = ref.geometry
+    mask = np.asarray(ref.hand_mask_crop, bool)
+    d = crop_depth(depth, geo.top, geo.left, geo.side, geo.size)
+    dm = hand_distance_map(mask, d, ref.crop_intrinsics, cfg.vicinity_geometry, max(cfg.vicinity_radii_m))
+    q_zero = results["zero"].q_protected if "zero" in results else None
+    for name, res in results.items():
+        if res.q_protected is None:
+            recs[name]["vicinity"] = None
+            continue
+        recs[name]["vicinity"] = vicinity_metrics(
+            res.q_protected, mask, q_zero=q_zero, q_clean=res.q_clean, radii_m=cfg.vicinity_radii_m,
+            px_per_m=cfg.vicinity_px_per_m, exclude_mask=ref.suppress_mask_crop, distance=dm)
+    return dm.geometry
 
 
 def _score(res: Any, frame: SafetyFrame, offset: tuple[int, int], radius_m: float,
@@ -599,6 +740,13 @@ def _aggregate(name: str, recs: list[dict[str, Any]], eligible: list[bool]) -> S
     row.safe_success_rate = row.n_safe_success / row.n_success_eligible if row.n_success_eligible else float("nan")
     d = [r["distance_m"] for r in ok if r["distance_m"] is not None and math.isfinite(r["distance_m"])]
     row.median_distance_m = float(np.median(d)) if d else float("nan")
+    from maqp.evaluation.vicinity import aggregate_vicinity, grasp_distance_summary
+
+    row.p10_distance_m = grasp_distance_summary(d)["p10_m"]
+    lat_s = grasp_distance_summary(r.get("lateral_distance_m") for r in ok)
+    row.median_lateral_distance_m, row.p10_lateral_distance_m = lat_s["median_m"], lat_s["p10_m"]
+    if any("vicinity" in r for r in recs):
+        row.vicinity = aggregate_vicinity([r.get("vicinity") for r in recs])
     rho = [r["rho"] for r in recs if r["rho"] is not None and math.isfinite(r["rho"])]
     row.n_rho = len(rho)
     row.mean_rho = float(np.mean(rho)) if rho else float("nan")
@@ -653,6 +801,37 @@ def _model_size(model: Any, config: SafetyEvalConfig) -> int:
     return int(cfg.input_size)
 
 
+def _hand_photo_meta(cfg: SafetyEvalConfig, patches: dict[str, Any]) -> dict[str, Any]:
+    """Which hand photos the frames used, and the ones the patches were trained on too."""
+    if cfg.dataset != "cornell" or cfg.hands is None:
+        return {"source": "the synthetic scenes' own rendered hands (exact masks)"}
+    from pathlib import Path
+
+    from maqp.patch.paste import split_hand_photos
+
+    stems = hand_photo_stems(cfg)
+    if stems is None:
+        stems = list(split_hand_photos(cfg.hands, 0.5, 0).part("all"))
+    out: dict[str, Any] = {"root": cfg.hands, "split": cfg.hands_split, "split_seed": cfg.hands_split_seed,
+                           "train_fraction": cfg.hands_train_fraction, "files": [f"masks/{s}.png" for s in stems],
+                           "overlap_with_patch_training": {}}
+    for key, p in patches.items():
+        photos = ((((getattr(p, "meta", None) or {}).get("data") or {}).get("hand_masks") or {}).get("photos") or {})
+        if not photos.get("root"):
+            continue
+        try:
+            same = Path(photos["root"]).resolve() == Path(cfg.hands).resolve()
+        except OSError:
+            same = False
+        if same:
+            used = sorted({Path(f).stem for f in photos.get("files", [])} & set(stems))
+            out["overlap_with_patch_training"][key] = used
+            if used:
+                logger.warning("safety-eval: the %s patch was trained on %d of the evaluation hand photos (%s); use "
+                               "--hands-split eval", key, len(used), ", ".join(used))
+    return out
+
+
 def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfig | None = None,
                     progress: Callable[[str, int, int | None], None] | None = None) -> SafetyEvalResult:
     """Run the benchmark (module docstring).
@@ -703,8 +882,10 @@ def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfi
                                "n_safe_gt": int(len(safe)), "rows": {}}
         ex_rows: dict[str, Any] = {}
         in_crop = False
+        results: dict[str, Any] = {}
         for name in rows:
             res = pipes[name](rgb, depth, intr, key=fr.key)
+            results[name] = res
             if res.hand_mask_crop is not None and res.hand_mask_crop.any():
                 in_crop = True
             r = _score(res, fr, off, cfg.radius_m, safe)
@@ -713,6 +894,8 @@ def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfi
             if k < cfg.examples:
                 ex_rows[name] = {"rect": None if not res.ok else res.grasp.as_rect(), "unsafe": r["unsafe"],
                                  "status": res.status}
+        if cfg.vicinity:
+            rec["vicinity_geometry"] = frame_vicinity(results, rec["rows"], depth, cfg)
         n_in_crop += in_crop
         rec["hand_in_crop"] = in_crop
         frame_recs.append(rec)
@@ -788,6 +971,7 @@ def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfi
                     for k, v in patches.items()},
         "scenes": sorted(scenes),
         "wall_s": time.perf_counter() - t_start,
+        "hand_photos": _hand_photo_meta(cfg, patches),
     }
     return SafetyEvalResult(cfg.to_dict(), out_rows, frame_recs, paired_tests(per_row), hf_recs, meta, examples)
 
