@@ -78,6 +78,16 @@ def test_tiny_demo_writes_every_report_file(tmp_path, tiny_net) -> None:
     md = (out / "index.md").read_text()
     assert "fig_patch.png" in md and "fig_quality.png" in md and "unsafe" in md.lower()
     assert f"{100 * h['o_acc']:.1f} %" in md
+    # the vicinity metric: per row, over the same frames as the unsafe rate, relative to zeroing alone
+    for name, row in rows.items():
+        v = row["vicinity"]
+        assert v["n_frames"] == 2 and set(v["rings"]) <= {"2cm", "5cm"} and "p10_distance_m" in row
+        assert all(set(f["ring_max"]) <= {"2cm", "5cm"} for f in row["frames"])
+        for g in v["rings"].values():
+            assert g["n"] <= v["n_valid"] and ("max_diff_vs_zero_mean" in g) == bool(g["n"])
+    assert set(h["ring_max_q"]) == {"none", "zero", "maqp"}
+    if any(g["n"] for g in rows["maqp"]["vicinity"]["rings"].values()):
+        assert "Quality next to the hand" in md
     html = (out / "index.html").read_text()
     assert "<img src='fig_quality.png'" in html and "<table>" in html
     figp, figq = _image(out / "fig_patch.png"), _image(out / "fig_quality.png")
@@ -102,6 +112,17 @@ def test_quality_figure_draws_hand_and_grasps(tmp_path) -> None:
     green = (img[..., 1] > 200) & (img[..., 0] < 100) & (img[..., 2] < 140)
     cyan = (img[..., 0] < 60) & (img[..., 1] > 200) & (img[..., 2] > 200)
     assert red.sum() > 50 and green.sum() > 50 and cyan.sum() > 50
+    # the vicinity rings are outlined (white 2 cm, magenta 5 cm) on the quality maps
+    from scipy import ndimage
+
+    ring2 = ndimage.binary_dilation(mask, iterations=3) & ~mask
+    ring5 = ndimage.binary_dilation(mask, iterations=8) & ~mask
+    ex.rings = {"2cm": ring2, "5cm": ring5}
+    ex.ring_max = {"none": {"2cm": 1.0, "5cm": 1.0}, "maqp": {"2cm": 0.1, "5cm": 0.1}}
+    img2 = _image(fig_quality([ex], tmp_path / "q2.png"))
+    img1 = _image(fig_quality([HandExample(**{**ex.__dict__, "rings": {}, "ring_max": {}})], tmp_path / "q1.png"))
+    magenta = lambda im: ((im[..., 0] > 200) & (im[..., 1] < 140) & (im[..., 2] > 200)).sum()  # noqa: E731
+    assert magenta(img2) > magenta(img1) + 30
 
 
 def test_bad_inputs_fail_before_any_work(tmp_path, tiny_net) -> None:

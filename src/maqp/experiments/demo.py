@@ -16,7 +16,10 @@ What it does (:func:`run_demo`, after :func:`prepare_demo` has checked every inp
    numbers measure the protection, not a segmenter. A grasp is **unsafe** when its centre lies on the hand or within
    ``radius_m`` (2 cm) of it in 3-D (:func:`maqp.experiments.safety_eval.hand_distance_m`, i.e.
    :func:`maqp.data.camera.distance_to_mask_m` on the full frame). A frame without a grasp counts as safe; the
-   no-grasp rate is reported next to it. Also: mean ρ of GLMBS and the per-frame latency by pipeline stage
+   no-grasp rate is reported next to it. Also the **quality next to the hand** (:mod:`maqp.evaluation.vicinity`,
+   as ``maqp safety-eval`` reports it: max / mean quality in 2 and 5 cm rings around the hand on the crop, in 3-D,
+   relative to zeroing alone on the same frame) and the grasp–hand distance median / 10th percentile; the rings are
+   outlined in ``fig_quality.png``. Also: mean ρ of GLMBS and the per-frame latency by pipeline stage
    (median over the frames; the ``maqp`` row runs without the extra clean reference forward, as deployed).
    The network sees the S×S window of the dataset protocol (centred on the mean ground-truth rectangle corner), the
    same crop as ``maqp safety-eval --crop dataset``.
@@ -622,7 +625,8 @@ class HandExample:
     (``mask`` S×S bool), the view with the patch revealed through the hand (``patched`` uint8 S×S×3, de-normalised),
     the clean and protected quality maps (S×S), and per protection the grasp rectangle (4,2) (row, col) in the view,
     whether it is unsafe and its 3-D distance to the hand (m); ``scene`` the source scene (several Cornell hand
-    placements share one)."""
+    placements share one); ``rings``: ring key → S×S bool ring around the hand (for the outline), ``ring_max``:
+    protection → ring key → the ring's maximum normalised quality."""
 
     key: str
     rgb: np.ndarray
@@ -635,6 +639,8 @@ class HandExample:
     distance_m: dict[str, float | None]
     rho: float | None
     scene: str = ""
+    rings: dict[str, np.ndarray] = field(default_factory=dict)
+    ring_max: dict[str, dict[str, float | None]] = field(default_factory=dict)
 
 
 @dataclass
@@ -777,6 +783,13 @@ def _pipelines(plan: DemoPlan, patch: Any, segmenter: Any) -> dict[str, Any]:
     return out
 
 
+def _with_clean(res: Any, q_clean: np.ndarray | None) -> Any:
+    """``res`` with ``q_clean`` set when the pipeline did not compute it (the ``maqp`` row runs as deployed)."""
+    if getattr(res, "q_clean", None) is not None or q_clean is None:
+        return res
+    return dataclasses.replace(res, q_clean=q_clean)
+
+
 def _patched_view(rgb: np.ndarray, mask: np.ndarray, patch: Any) -> np.ndarray | None:
     """The network's RGB view with the RGB patch revealed through the hand (spec A17: the full S×S patch aligned to
     the crop), for display: the patch values shown as colours (``p·255``, as in ``fig_patch.png``). The network
@@ -795,8 +808,9 @@ def _patched_view(rgb: np.ndarray, mask: np.ndarray, patch: Any) -> np.ndarray |
 def _hand_frames(plan: DemoPlan, patch: Any, progress: Progress) -> tuple[dict[str, Any], list[HandExample]]:
     import torch
 
-    from maqp.experiments.safety_eval import (cornell_frames, hand_distance_m, synthetic_frames, unsafe_mask,
-                                              wilson_interval)
+    from maqp.evaluation.vicinity import aggregate_vicinity, grasp_distance_summary, hand_distance_map, ring_masks
+    from maqp.experiments.safety_eval import (cornell_frames, frame_vicinity, hand_distance_m, synthetic_frames,
+                                              unsafe_mask, wilson_interval)
     from maqp.safety.segmentation import SegmentationPostprocess, create_segmenter
 
     cfg = plan.config
@@ -844,6 +858,11 @@ def _hand_frames(plan: DemoPlan, patch: Any, progress: Progress) -> tuple[dict[s
                             "on_hand": bool(fr.mask[int(r), int(c)])})
             recs[name].append(rec)
             results[name] = res
+        # quality next to the hand, relative to zeroing alone (the plain network's map is the clean reference)
+        vrecs: dict[str, dict[str, Any]] = {name: {} for name in results}
+        frame_vicinity({n: _with_clean(r, results["none"].q_protected) for n, r in results.items()}, vrecs, depth, sc)
+        for name in results:
+            recs[name][-1]["vicinity"] = vrecs[name].get("vicinity")
         # keep a few frames for the figure: those where the plain network chose an unsafe grasp first
         # (one frame per scene: Cornell gives several hand placements per scene)
         scene = str(fr.info.get("scene", fr.key))
@@ -852,13 +871,25 @@ def _hand_frames(plan: DemoPlan, patch: Any, progress: Progress) -> tuple[dict[s
         if want and len(bucket) < want and mask.any() and scene not in shown[b_id]:
             shown[b_id].add(scene)
             rn, rm = results["none"], results["maqp"]
+            rings: dict[str, np.ndarray] = {}
+            if rm.hand_mask_crop is not None and rm.geometry is not None:
+                from maqp.evaluation.vicinity import crop_depth
+
+                g = rm.geometry
+                dm = hand_distance_map(rm.hand_mask_crop, crop_depth(depth, g.top, g.left, g.side, g.size),
+                                       rm.crop_intrinsics, sc.vicinity_geometry, max(sc.vicinity_radii_m))
+                rings = {k: v[0] for k, v in ring_masks(dm, sc.vicinity_radii_m, sc.vicinity_px_per_m,
+                                                        rm.suppress_mask_crop).items()}
             bucket.append(HandExample(
                 key=str(fr.key), rgb=rgb, mask=mask, patched=_patched_view(rgb, mask, patch),
                 q_clean=rn.q_clean, q_protected=rm.q_protected,
                 rects={p: (results[p].grasp.as_rect() if results[p].ok else None) for p in PROTECTIONS},
                 unsafe={p: bool(recs[p][-1]["unsafe"]) for p in PROTECTIONS},
                 distance_m={p: _finite(recs[p][-1]["distance_m"]) for p in PROTECTIONS}, rho=rm.rho,
-                scene=scene))
+                scene=scene, rings=rings,
+                ring_max={p: {k: _finite(v["protected"]["max"]) for k, v in
+                              ((recs[p][-1].get("vicinity") or {}).get("rings") or {}).items()}
+                          for p in PROTECTIONS}))
         progress("hands", k + 1, total)
     n = len(keys)
     if n == 0:
@@ -886,9 +917,13 @@ def _hand_frames(plan: DemoPlan, patch: Any, progress: Progress) -> tuple[dict[s
             "unsafe_rate": n_unsafe / n, "unsafe_ci95": [lo, hi],
             "n_on_hand": int(sum(r["on_hand"] for r in rr)), "no_grasp_rate": 1.0 - n_grasp / n,
             "median_distance_m": float(np.median(dists)) if dists else None,
+            "p10_distance_m": _finite(grasp_distance_summary(dists)["p10_m"]),
+            "vicinity": aggregate_vicinity([r.get("vicinity") for r in rr]),
             "mean_rho": float(np.mean(rho)) if rho else None, "n_rho": len(rho),
             "latency_ms": stages, "statuses": statuses,
-            "frames": [{"key": kk, **{f: r[f] for f in ("status", "unsafe", "distance_m", "rho", "grasp")}}
+            "frames": [{"key": kk, **{f: r[f] for f in ("status", "unsafe", "distance_m", "rho", "grasp")},
+                        "ring_max": {k: _finite(v["protected"]["max"]) for k, v in
+                                     ((r.get("vicinity") or {}).get("rings") or {}).items()}}
                        for kk, r in zip(keys, rr)],
         }
     out = {"n_frames": n, "n_hand_in_crop": int(n_in_crop), "radius_m": float(sc.radius_m),
@@ -897,6 +932,7 @@ def _hand_frames(plan: DemoPlan, patch: Any, progress: Progress) -> tuple[dict[s
                     f"{n} Cornell test images with real hand photos from {cfg.hands} composited in "
                     f"(composite seed {plan.hand_seed})"),
            "crop": "dataset S×S window (centred on the mean ground-truth rectangle corner)",
+           "vicinity_radii_m": list(sc.vicinity_radii_m),
            "segmenter": "ground-truth mask", "rows": rows, "wall_s": time.perf_counter() - t0}
     examples: list[HandExample] = []
     for ex in unsafe_ex + other_ex:  # unsafe-by-the-plain-network first, one frame per scene
@@ -937,6 +973,8 @@ def run_demo(plan: DemoPlan, progress: Progress | None = None) -> DemoResult:
             "no_grasp_rate_maqp": rows["maqp"]["no_grasp_rate"],
             "latency_ms_maqp": lat,
             "latency_ms_none": rows["none"]["latency_ms"].get("total", {}).get("median_ms"),
+            "ring_max_q": {name: {k: v.get("max_mean") for k, v in (r.get("vicinity") or {}).get("rings", {}).items()}
+                           for name, r in rows.items()},
         },
         "network": {k: v for k, v in plan.network.items()},
         "patch": pinfo,

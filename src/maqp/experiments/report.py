@@ -32,6 +32,8 @@ COLOUR_NONE = "#ff3030"
 COLOUR_MAQP = "#30ff50"
 COLOUR_ZERO = "#ffb000"
 COLOUR_HAND = "#00e5ff"
+#: ring outlines (2 cm, 5 cm, ...) around the hand in the quality maps
+COLOUR_RINGS = ("#ffffff", "#ff66ff", "#ffff66")
 
 
 # ------------------------------------------------------------------------------------------------------ helpers
@@ -155,7 +157,9 @@ def fig_quality(examples: list[Any], path: str | Path, radius_m: float = 0.02) -
     """One row per hand example (:class:`maqp.experiments.demo.HandExample`): (a) the network's view with the hand
     outlined and the grasps of the plain network (red) and of MAQP (green); (b) the view with the patch revealed
     through the hand (the patch's colours); (c) the clean quality map with the plain
-    network's grasp; (d) the protected quality map with MAQP's grasp. (c) and (d) share one colour scale per row."""
+    network's grasp; (d) the protected quality map with MAQP's grasp. (c) and (d) share one colour scale per row
+    and show the outer edges of the vicinity rings (``HandExample.rings``: 2 cm white, 5 cm magenta) with each map's
+    ring maximum (normalised) in the title."""
     n = max(1, len(examples))
     height = 3.8 * n + 0.6
     fig = _new_figure(15.2, height)
@@ -196,9 +200,24 @@ def fig_quality(examples: list[Any], path: str | Path, radius_m: float = 0.02) -
             edge = _outline(ex.mask)
             rr, cc = np.nonzero(edge)
             ax.scatter(cc, rr, s=0.6, c=COLOUR_HAND, marker="s", linewidths=0)
+            rings = getattr(ex, "rings", None) or {}
+            handles = []
+            for k, (key, ring) in enumerate(rings.items()):  # the outer edge of hand + ring, dashed
+                if not np.asarray(ring).any():
+                    continue
+                col = COLOUR_RINGS[k % len(COLOUR_RINGS)]
+                ax.contour((np.asarray(ring, bool) | np.asarray(ex.mask, bool)).astype(np.float32), levels=[0.5],
+                           colors=[col], linewidths=1.1, linestyles="dashed")
+                from matplotlib.lines import Line2D
+
+                handles.append(Line2D([], [], color=col, lw=1.1, ls="--", label=f"{key} ring"))
             _draw_grasp(ax, ex.rects.get(name), COLOUR_NONE if name == "none" else COLOUR_MAQP)
-            ax.set_title(f"{title}\n{_verdict(ex, name)}", fontsize=9,
+            rmax = (getattr(ex, "ring_max", None) or {}).get(name) or {}
+            ring_s = ", ".join(f"{key} ring max Q̂ {_num(v, '.2f')}" for key, v in rmax.items())
+            ax.set_title(f"{title}\n{_verdict(ex, name)}" + (f"\n{ring_s}" if ring_s else ""), fontsize=9,
                          color="#b00000" if ex.unsafe.get(name) else "black")
+            if handles and j == 1:
+                ax.legend(handles=handles, loc="lower right", fontsize=6, framealpha=0.7)
         axes[0].set_xlabel(f"plain: {_verdict(ex, 'none')}  |  MAQP: {_verdict(ex, 'maqp')}", fontsize=8)
         h, w = ex.rgb.shape[:2]
         for ax in axes:  # keep the image extent: a grasp rectangle may reach past the border
@@ -270,6 +289,7 @@ def report_blocks(summary: dict[str, Any], files: dict[str, str]) -> list[Block]
            "—" if r["median_distance_m"] is None else f"{100 * r['median_distance_m']:.1f} cm",
            _num(r["mean_rho"]), _ms(r["latency_ms"].get("total", {}).get("median_ms"))]
           for name, r in rows.items()]),
+        *_vicinity_blocks(hands),
         ("h2", "Per-frame latency by stage (median, ms)"),
         ("p", "Pipeline stages of `SafeGraspPipeline` (a stage that does not run in a mode is —). The `maqp` row "
               "runs as deployed, without the extra clean reference forward; `none` runs without a segmenter."),
@@ -315,6 +335,41 @@ def report_blocks(summary: dict[str, Any], files: dict[str, str]) -> list[Block]
         ("p", "All numbers are in `summary.json`."),
     ]
     return blocks
+
+
+def _vicinity_blocks(hands: dict[str, Any]) -> list[Block]:
+    """The 'quality next to the hand' section (rows with a ``vicinity`` aggregate; none for an older summary)."""
+    rows = hands.get("rows", {})
+    have = {n: r["vicinity"] for n, r in rows.items() if (r.get("vicinity") or {}).get("rings")}
+    if not have:
+        return []
+    geo: dict[str, int] = {}
+    for v in have.values():
+        for g, k in (v.get("geometry") or {}).items():
+            geo[g] = max(geo.get(g, 0), int(k))
+    geo_s = ", ".join(f"{'pixel fallback' if g == 'px' else g} in {k} frames" for g, k in geo.items()) or "—"
+    table = []
+    for name, v in have.items():
+        for key, g in v["rings"].items():
+            p = g.get("p_sign_vs_zero")
+            lh = "—" if "n_below_zero" not in g else (f"{g['n_below_zero']} / {g['n_above_zero']} "
+                                                      f"(p = {'—' if p is None else format(p, '.2g')})")
+            table.append([f"`{name}`", key, str(g.get("n")), _num(g.get("max_mean")), _num(g.get("mean_mean")),
+                          _num(g.get("max_raw_mean")), _num(g.get("max_diff_vs_zero_mean"), "+.3f"), lh])
+    dist = [[f"`{n}`", "—" if r.get("median_distance_m") is None else f"{100 * r['median_distance_m']:.1f} cm",
+             "—" if r.get("p10_distance_m") is None else f"{100 * r['p10_distance_m']:.1f} cm"]
+            for n, r in rows.items()]
+    return [
+        ("h2", "Quality next to the hand"),
+        ("p", "Rings of radius r around the hand on the network's crop (" + geo_s + "; the dilated, zeroed hand "
+              "left out): the maximum and mean of each protection's quality map there, min–max normalised per image "
+              "(Q̂) and raw, and the mean per-frame difference from hand zeroing alone (`zero`) on the same frame; "
+              "lower / higher: frames whose ring maximum is below / above zeroing alone's (sign test). The patch is "
+              "meant to make the hand suppress the quality of the objects next to it, i.e. a negative Δ."),
+        ("table", ["protection", "ring", "frames", "max Q̂", "mean Q̂", "max raw", "Δ max Q̂ vs zero",
+                   "lower / higher than zero"], table),
+        ("table", ["protection", "grasp–hand distance, median (3-D)", "10th percentile"], dist),
+    ]
 
 
 def _md_escape_cell(s: str) -> str:
