@@ -158,13 +158,30 @@ def _is_run_output(p: Path) -> bool:
     return p.name in RUN_OUTPUTS or (p.name.startswith((".summary.json.", ".video.")) and p.name.endswith(".tmp"))
 
 
-def _median_timings(lines: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    per: dict[str, list[float]] = {}
-    for line in lines:
+class _StreamStats:
+    """What the summary needs from the frames seen so far, without keeping the frames' JSON lines: the loop runs for
+    as long as the camera does, so memory per frame is a few floats (one per timed stage), not a dict."""
+
+    def __init__(self) -> None:
+        from array import array
+
+        self._array = array
+        self.frames = 0
+        self.grasps = 0
+        self.statuses: dict[str, int] = {}
+        self.timings: dict[str, Any] = {}
+
+    def add(self, line: dict[str, Any]) -> None:
+        self.frames += 1
+        self.grasps += bool(line.get("ok"))
+        key = str(line["status"]).split(":")[0]
+        self.statuses[key] = self.statuses.get(key, 0) + 1
         for k, v in (line.get("timings") or {}).items():
             if isinstance(v, (int, float)):
-                per.setdefault(k, []).append(float(v))
-    return {k: {"median_ms": 1000 * statistics.median(v), "frames": len(v)} for k, v in per.items()}
+                self.timings.setdefault(k, self._array("d")).append(float(v))
+
+    def median_timings(self) -> dict[str, dict[str, float]]:
+        return {k: {"median_ms": 1000 * statistics.median(v), "frames": len(v)} for k, v in self.timings.items()}
 
 
 def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = None, video: bool = True,
@@ -209,8 +226,9 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
     if max_frames is not None:
         total = max_frames if total is None else min(total, max_frames)
 
-    lines: list[dict[str, Any]] = []
-    write_errors: list[str] = []
+    stats = _StreamStats()
+    n_write_errors = 0
+    first_write_error: str | None = None
     last_shape: tuple[int, int] = (480, 640)
     stopped = None
     prog_ctx: Any = None
@@ -265,7 +283,10 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
                         write()
                     except Exception as e:  # noqa: BLE001 - a full disk, a removed folder: counted, the loop goes on
                         line["write_error"] = f"{type(e).__name__}: {e}"
-                        write_errors.append(f"{target}: {e.strerror if isinstance(e, OSError) and e.strerror else e}")
+                        n_write_errors += 1
+                        if first_write_error is None:
+                            first_write_error = \
+                                f"{target}: {e.strerror if isinstance(e, OSError) and e.strerror else e}"
                         if target == fpath:
                             fpath.unlink(missing_ok=True)  # no partial PNG
                         break
@@ -277,7 +298,7 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
                 line["loop_s"] = time.perf_counter() - t0
                 jf.write(json.dumps(line, allow_nan=False, default=_json_default) + "\n")
                 jf.flush()
-                lines.append(line)
+                stats.add(line)
                 count += 1
                 if prog_ctx is not None:
                     prog_ctx.update(task, advance=1, status=line["status"][:40])
@@ -288,23 +309,19 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
         if window is not None:
             window.close()
 
-    statuses: dict[str, int] = {}
-    for line in lines:
-        key = str(line["status"]).split(":")[0]
-        statuses[key] = statuses.get(key, 0) + 1
     summary = {
-        "frames": len(lines),
-        "grasps": sum(1 for line in lines if line.get("ok")),
-        "statuses": statuses,
-        "median_latency": _median_timings(lines),
+        "frames": stats.frames,
+        "grasps": stats.grasps,
+        "statuses": stats.statuses,
+        "median_latency": stats.median_timings(),
         "wall_s": time.perf_counter() - t_start,
         "results": str(results_path),
         "frames_dir": str(frames_dir),
         "video": None if video_path is None else str(video_path),
         "video_backend": None if sink is None else sink.backend,
         "source_stopped": stopped,
-        "write_errors": len(write_errors),
-        "first_write_error": write_errors[0] if write_errors else None,
+        "write_errors": n_write_errors,
+        "first_write_error": first_write_error,
     }
     return summary
 
