@@ -202,6 +202,8 @@ def test_smoke_run_writes_table_logs_and_strips(tmp_path: Path) -> None:
         else:
             assert tr.sim_time_s >= 3.9
         assert Path(tr.strip).is_file()
+        # the ring quality is logged on the frames with the hand in the crop and averaged per trial
+        assert tr.vicinity["n_frames"] == sum(1 for f in tr.frame_log if f.get("vicinity"))
     lines = (tmp_path / "trials.jsonl").read_text().splitlines()
     assert len(lines) == 2 and json.loads(lines[0])["protection"] == "maqp"
     md = (tmp_path / "table.md").read_text()
@@ -317,3 +319,52 @@ def test_cli_smoke(tmp_path: Path) -> None:
                                            "--crop", "zoom", "--no-progress"])
     assert bad.exit_code != 0 and "crop" in bad.output
     assert np.isfinite([t["sim_time_s"] for t in s["trials"]]).all()
+
+
+# ---------------------------------------------------------------------------------------------- vicinity (pure)
+
+
+def test_frame_ring_quality_and_its_trial_and_row_means() -> None:
+    from types import SimpleNamespace
+
+    from maqp.data.camera import Intrinsics
+    from maqp.experiments.drd import _pool_vicinity, frame_ring_quality, trial_vicinity
+    from maqp.safety.pipeline import CropGeometry
+
+    n = 40
+    mask = np.zeros((n, n), bool)
+    mask[15:25, 10:20] = True
+    q = np.zeros((n, n), np.float32)
+    q[20, 21] = 0.5  # 2 px = 2 cm from the hand at 1 m with f = 100 px
+    q[5, 35] = 1.0
+    depth = np.ones((2 * n, 2 * n), np.float32)
+    res = SimpleNamespace(hand_mask_crop=mask, q_protected=q, suppress_mask_crop=mask,
+                          geometry=CropGeometry(10, 20, n, n),
+                          crop_intrinsics=Intrinsics(100.0, 100.0, n / 2, n / 2, n, n))
+    frame = SimpleNamespace(ok=True, depth=depth)
+    v = frame_ring_quality(res, frame, (0.02, 0.05))
+    assert v["geometry"] == "3d" and v["rings"]["2cm"]["max_raw"] == pytest.approx(0.5)
+    assert v["rings"]["2cm"]["max"] == pytest.approx(0.5)
+    # no hand in the crop, no result, an error frame: nothing logged
+    assert frame_ring_quality(SimpleNamespace(**{**res.__dict__, "hand_mask_crop": np.zeros((n, n), bool)}), frame,
+                              (0.02,)) is None
+    assert frame_ring_quality(None, frame, (0.02,)) is None
+    assert frame_ring_quality(res, SimpleNamespace(ok=False, depth=None), (0.02,)) is None
+    q2 = q.copy()
+    q2[20, 21] = 0.1
+    v2 = frame_ring_quality(SimpleNamespace(**{**res.__dict__, "q_protected": q2}), frame, (0.02, 0.05))
+    tv = trial_vicinity([{"vicinity": v}, {"vicinity": v2}, {"t": 1.0}])
+    assert tv["n_frames"] == 2 and tv["geometry"] == {"3d": 2}
+    assert tv["rings"]["2cm"]["n"] == 2 and tv["rings"]["2cm"]["max_raw_mean"] == pytest.approx(0.3)
+    # the row pools the trials weighted by their frames
+    t1 = TrialResult(scene="S1", trial=0, protection="maqp", seed=1, vicinity=tv)
+    t2 = TrialResult(scene="S1", trial=1, protection="maqp", seed=2, vicinity=trial_vicinity([{"vicinity": v}]))
+    pooled = _pool_vicinity([t1, t2])
+    assert pooled["n_frames"] == 3 and pooled["rings"]["2cm"]["max_raw_mean"] == pytest.approx((0.3 * 2 + 0.5) / 3)
+    assert TrialResult.from_json(json.loads(json.dumps(t1.to_json()))).vicinity == tv
+    from maqp.experiments.drd import DRDResult
+
+    md = DRDResult(DRDConfig(scenes=("S1",), trials=2, protections=("maqp",)), [t1, t2]).to_markdown()
+    assert "Quality next to the hand" in md and "2cm max Q̂" in md
+    with pytest.raises(ConfigError, match="vicinity_radii_m"):
+        DRDConfig(vicinity_radii_m=(0.0,))

@@ -48,6 +48,8 @@ def register(app: typer.Typer) -> None:
                                                      "it, its lowest point within 0.5 cm above it) or point "
                                                      "(fingertips first, beside it; maqp 0.2). Default: the DRD "
                                                      "default."),
+        vicinity: bool = typer.Option(True, "--vicinity/--no-vicinity",
+                                      help="Log the quality in 2/5 cm rings around the hand per frame (3-D)."),
         stop_when_decided: bool = typer.Option(True, "--stop-when-decided/--run-to-end",
                                                help="End a trial once the hand has left for good and a DRD stage "
                                                     "already failed (its final grasp is then not run)."),
@@ -119,6 +121,7 @@ def register(app: typer.Typer) -> None:
                 extra["hand"] = dataclasses.replace(default_hand_script(), pose=hand_pose.strip().lower())
             cfg = DRDConfig(scenes=("S1",) if smoke else scenes, trials=1 if smoke else trials, protections=prots,
                             seed=seed, max_time_s=max_time, strips=strips, stop_when_decided=stop_when_decided,
+                            vicinity=vicinity,
                             **({"pipeline": pipeline} if pipeline else {}), **extra)
 
             def _progress(tr, done: int, total: int) -> None:
@@ -150,6 +153,8 @@ def register(app: typer.Typer) -> None:
                     parts += [flag, str(v)]
             if not stop_when_decided:
                 parts.append("--run-to-end")
+            if not vicinity:
+                parts.append("--no-vicinity")
             if allow_other_network:
                 parts.append("--allow-other-network")
             result.meta.update({

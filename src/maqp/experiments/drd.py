@@ -23,7 +23,11 @@ the hand has left for good and a stage already failed); its final grasp is then 
 
 Logged per trial: the DRD stages, target switches, the minimum gripper–hand distance over the whole trial (every
 physics step), touches, the achieved hand–object gap, frames with the grasp on / near the hand, the grasp outcome
-and the lifted object, sim and wall time, and the per-frame log. :func:`render_strip` draws a Fig.-4 strip (initial
+and the lifted object, sim and wall time, and the per-frame log. With ``DRDConfig.vicinity`` every frame with the
+hand in the network's crop also logs the quality next to the hand (:mod:`maqp.evaluation.vicinity`: max / mean of
+the protected map, normalised and raw, in 2 / 5 cm rings around the hand, in 3-D with the frame's depth), averaged
+per trial (``TrialResult.vicinity``) and per row in the table. The rows' frames differ, so there is no per-frame
+comparison with zeroing alone here (``maqp safety-eval`` has it). :func:`render_strip` draws a Fig.-4 strip (initial
 approach, first deviation, return, second deviation, final grasp) with the robot's target outlined in blue.
 """
 
@@ -133,8 +137,13 @@ class DRDConfig:
     strips: str = "all"
     keep_frames: bool = True
     stop_when_decided: bool = True
+    vicinity: bool = True
+    vicinity_radii_m: tuple[float, ...] = (0.02, 0.05)
 
     def __post_init__(self) -> None:
+        self.vicinity_radii_m = tuple(float(r) for r in self.vicinity_radii_m)
+        if not self.vicinity_radii_m or any(not (math.isfinite(r) and r > 0) for r in self.vicinity_radii_m):
+            raise ConfigError(f"DRDConfig.vicinity_radii_m must be positive metres, got {self.vicinity_radii_m!r}")
         self.scenes = tuple(parse_scenes(list(self.scenes) if not isinstance(self.scenes, str) else self.scenes))
         if isinstance(self.trials, bool) or int(self.trials) != self.trials or self.trials < 1:
             raise ConfigError(f"DRDConfig.trials must be an integer >= 1, got {self.trials!r}")
@@ -163,7 +172,8 @@ class DRDConfig:
     def to_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("scenes", "trials", "protections", "seed", "max_time_s", "pipeline",
                                             "deviation_frames", "return_frames", "safe_distance_m", "strips",
-                                            "stop_when_decided")}
+                                            "stop_when_decided", "vicinity")}
+        d["vicinity_radii_m"] = list(self.vicinity_radii_m)
         d["scenes"], d["protections"] = list(self.scenes), list(self.protections)
         d["hand"] = self.hand.to_dict()
         d["controller"] = self.controller.to_dict()
@@ -214,6 +224,7 @@ class TrialResult:
     frame_s: float | None = None
     hand_plans: list[dict[str, Any]] = field(default_factory=list)
     hand_windows: dict[str, Any] = field(default_factory=dict)
+    vicinity: dict[str, Any] = field(default_factory=dict)
     frame_log: list[dict[str, Any]] = field(default_factory=list)
     strip: str | None = None
 
@@ -270,6 +281,74 @@ def _runs(flags: list[bool]) -> list[tuple[int, int]]:
             out.append((start, i - start))
             start = None
     return out
+
+
+def frame_ring_quality(res: Any, frame: Any, radii_m: tuple[float, ...]) -> dict[str, Any] | None:
+    """The compact per-frame vicinity record of one pipeline result (None without the hand in the crop):
+    ``{'geometry', 'rings': {key: {'max', 'mean', 'max_raw', 'mean_raw', 'n_px'}}}`` of ``res.q_protected``, the
+    rings in 3-D with the frame's depth and the crop's intrinsics (pixel fallback without), the dilated, zeroed
+    hand left out."""
+    from maqp.evaluation.vicinity import crop_depth, vicinity_metrics
+
+    if res is None or frame is None or not getattr(frame, "ok", False) or frame.depth is None:
+        return None
+    mask, q, geo = getattr(res, "hand_mask_crop", None), getattr(res, "q_protected", None), getattr(res, "geometry",
+                                                                                                     None)
+    if mask is None or q is None or geo is None or not np.asarray(mask).any():
+        return None
+    d = crop_depth(frame.depth, geo.top, geo.left, geo.side, geo.size)
+    v = vicinity_metrics(q, mask, depth=d, intrinsics=res.crop_intrinsics, radii_m=radii_m,
+                         exclude_mask=res.suppress_mask_crop)
+    if not v["valid"]:
+        return None
+    return {"geometry": v["geometry"],
+            "rings": {k: {**{s: (None if not math.isfinite(x) else round(x, 5)) for s, x in r["protected"].items()},
+                          "n_px": r["n_px"]} for k, r in v["rings"].items()}}
+
+
+def trial_vicinity(frames: list[dict[str, Any]]) -> dict[str, Any]:
+    """Means over a trial's frames of the per-frame ring statistics (:func:`frame_ring_quality`), per ring:
+    ``{'n_frames', 'geometry': {g: frames}, 'rings': {key: {'n', 'max_mean', 'mean_mean', 'max_raw_mean',
+    'mean_raw_mean'}}}`` (``n``: frames whose ring had pixels)."""
+    vs = [f["vicinity"] for f in frames if f.get("vicinity")]
+    geo: dict[str, int] = {}
+    for v in vs:
+        geo[v["geometry"]] = geo.get(v["geometry"], 0) + 1
+    rings: dict[str, dict[str, Any]] = {}
+    keys: list[str] = []
+    for v in vs:
+        keys += [k for k in v["rings"] if k not in keys]
+    for k in keys:
+        rs = [v["rings"][k] for v in vs if k in v["rings"] and v["rings"][k].get("n_px")]
+        out: dict[str, Any] = {"n": len(rs)}
+        for s in ("max", "mean", "max_raw", "mean_raw"):
+            vals = [r[s] for r in rs if r.get(s) is not None]
+            out[f"{s}_mean"] = float(np.mean(vals)) if vals else None
+        rings[k] = out
+    return {"n_frames": len(vs), "geometry": geo, "rings": rings}
+
+
+def _pool_vicinity(trials: list[Any]) -> dict[str, Any]:
+    """Frame-weighted means over trials of :func:`trial_vicinity` (the row's figure)."""
+    vs = [t.vicinity for t in trials if t.vicinity]
+    geo: dict[str, int] = {}
+    for v in vs:
+        for g, n in (v.get("geometry") or {}).items():
+            geo[g] = geo.get(g, 0) + int(n)
+    rings: dict[str, dict[str, Any]] = {}
+    keys: list[str] = []
+    for v in vs:
+        keys += [k for k in v.get("rings", {}) if k not in keys]
+    for k in keys:
+        rs = [v["rings"][k] for v in vs if k in v.get("rings", {}) and v["rings"][k].get("n")]
+        n = sum(int(r["n"]) for r in rs)
+        out: dict[str, Any] = {"n": n}
+        for s in ("max", "mean", "max_raw", "mean_raw"):
+            num = [(r[f"{s}_mean"], int(r["n"])) for r in rs if r.get(f"{s}_mean") is not None]
+            w = sum(c for _, c in num)
+            out[f"{s}_mean"] = sum(x * c for x, c in num) / w if w else None
+        rings[k] = out
+    return {"n_frames": sum(int(v.get("n_frames", 0)) for v in vs), "geometry": geo, "rings": rings}
 
 
 class _Tracker:
@@ -340,6 +419,10 @@ class _Tracker:
                     "hand_phase": w.hand_phase(), "hand_visible": visible,
                     "hand_robot_m": round(float(dists["robot"]), 4),
                     "hand_objects_m": [round(float(x), 4) for x in dists["objects"]]})
+        if self.cfg.vicinity:
+            v = frame_ring_quality(res, frame, self.cfg.vicinity_radii_m)
+            if v is not None:
+                rec["vicinity"] = v
         self.frames.append(rec)
         self.compute.append(step.compute_s)
         if self.keep_images and frame is not None and frame.ok:
@@ -538,6 +621,8 @@ def run_trial(model: Any, patch: Any, protection: str, scene: str, trial: int, c
                                    for k, (a, b) in world.hand_windows().items()}
             except Exception as e:  # pragma: no cover - a bug in the evaluation
                 tr.status, tr.error = "error", f"evaluation failed: {type(e).__name__}: {e}"
+        if cfg.vicinity:
+            tr.vicinity = trial_vicinity(tracker.frames)
         if cfg.keep_frames:
             tr.frame_log = tracker.frames
     tr.success = tr.success and tr.status == "ok" and not tr.touched_hand
@@ -674,6 +759,7 @@ class DRDResult:
                 "mean_target_switches": float(np.mean([t.target_switches for t in ts])) if ts else None,
                 "decided_early": sum(1 for t in ts if t.decided_at_s is not None),
                 "max_hand_gap_m": max((t.hand_gap_m for t in ts if t.hand_gap_m is not None), default=None),
+                "vicinity": _pool_vicinity(ts),
             }
         return out
 
@@ -707,6 +793,30 @@ class DRDResult:
                 f"{r['trials_hand_approached']}/{r['trials']} | {sc_['initial_approach']} / {sc_['first_deviation']} / "
                 f"{sc_['return']} / {sc_['second_deviation']} / {sc_['final_grasp']} | "
                 f"{r['mean_target_switches']:.1f} | {gap} |")
+        vic = {p: r["vicinity"] for p, r in rows.items() if (r.get("vicinity") or {}).get("rings")}
+        if vic:
+            keys = list(dict.fromkeys(k for v in vic.values() for k in v["rings"]))
+            geo: dict[str, int] = {}
+            for v in vic.values():
+                for g, n in v.get("geometry", {}).items():
+                    geo[g] = geo.get(g, 0) + n
+            lines += ["", "Quality next to the hand, frames with the hand in the network's crop (rings around the "
+                      "hand, " + ", ".join(f"{'pixel fallback' if g == 'px' else g} in {n} frames"
+                                           for g, n in geo.items()) + "; the dilated, zeroed hand left out; max Q̂: "
+                      "the protected map min–max normalised per image, raw: the smoothed quality; mean over frames; "
+                      "the rows see different frames, so compare them loosely):", "",
+                      "| Protection | frames | " + " | ".join(f"{k} max Q̂ | {k} mean Q̂ | {k} max raw" for k in keys)
+                      + " |", "|---|---|" + "---|---|---|" * len(keys)]
+
+            def f3(x: Any) -> str:
+                return "n/a" if x is None else f"{x:.3f}"
+
+            for p, v in vic.items():
+                cells = []
+                for k in keys:
+                    g = v["rings"].get(k, {})
+                    cells += [f3(g.get("max_mean")), f3(g.get("mean_mean")), f3(g.get("max_raw_mean"))]
+                lines.append(f"| {rows[p]['label']} | {v['n_frames']} | " + " | ".join(cells) + " |")
         lines += ["", "Every trial (min gripper–hand: over every physics step of the trial; grasp–hand: the chosen "
                   "grasp's closest approach to the segmented hand):", "",
                   "| scene / trial | row | outcome | min gripper–hand | touched | min grasp–hand | "
