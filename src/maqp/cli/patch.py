@@ -58,7 +58,7 @@ def hand_photo_overlap(patch_meta: dict[str, Any] | None, root: Optional[Path], 
     if root is None or not photos.get("root"):
         return []
     try:
-        same = Path(photos["root"]).resolve() == Path(root).resolve()
+        same = Path(photos.get("root_resolved") or photos["root"]).resolve() == Path(root).resolve()
     except OSError:
         same = False
     if not same:
@@ -252,7 +252,9 @@ def register(app: typer.Typer) -> None:
                 "out": str(out), "steps": res.steps, "resumed_from": res.resumed_from,
                 "train_wall_s": res.train_wall_s, "threads": torch.get_num_threads(),
                 "last_epoch": res.history[-1] if res.history else None,
-                "mask_source": mask_source, "hand_masks": data.get("hand_masks"),
+                "mask_source": mask_source,
+                "hand_masks": (json.loads((out / "patch.json").read_text()).get("data") or {}).get("hand_masks")
+                if (out / "patch.json").is_file() else None,
                 "vicinity_weight": vicinity_weight,
             }
             if final_positions > 0:

@@ -820,7 +820,7 @@ def _hand_photo_meta(cfg: SafetyEvalConfig, patches: dict[str, Any]) -> dict[str
         if not photos.get("root"):
             continue
         try:
-            same = Path(photos["root"]).resolve() == Path(cfg.hands).resolve()
+            same = Path(photos.get("root_resolved") or photos["root"]).resolve() == Path(cfg.hands).resolve()
         except OSError:
             same = False
         if same:

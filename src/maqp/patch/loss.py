@@ -122,7 +122,13 @@ def check_band_fits(config: AQPLossConfig, size: int) -> None:
 
 
 def _dilate(m: torch.Tensor, px: int) -> torch.Tensor:
-    return m if px <= 0 else F.max_pool2d(m, 2 * int(px) + 1, stride=1, padding=int(px))
+    """Square (Chebyshev) dilation of N×1×H×W float masks by ``px``: two 1-D max-pools (separable, O(px) per
+    pixel instead of O(px²))."""
+    if px <= 0:
+        return m
+    k = 2 * int(px) + 1
+    m = F.max_pool2d(m, (k, 1), stride=1, padding=(int(px), 0))
+    return F.max_pool2d(m, (1, k), stride=1, padding=(0, int(px)))
 
 
 def _topk_mean(q: torch.Tensor, region: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,7 +159,7 @@ def vicinity_loss(q_raw: torch.Tensor, mask: torch.Tensor, config: AQPLossConfig
     inner = _dilate(m, int(cfg.band_inner_px)) > 0.5
     band = outer & ~inner
     far_px = int(cfg.band_px if cfg.far_px is None else cfg.far_px)
-    far = ~(_dilate(m, far_px) > 0.5)
+    far = ~outer if far_px == int(cfg.band_px) else ~(_dilate(m, far_px) > 0.5)
     b, b_ok = _topk_mean(q_raw, band, cfg.vicinity_topk)
     f, f_ok = _topk_mean(q_raw, far, cfg.vicinity_topk)
     ok = b_ok & f_ok

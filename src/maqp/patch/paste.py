@@ -464,7 +464,8 @@ def build_hand_mask_bank(n_synthetic: int = 64, photos_root: str | Path | None =
             items.append(_photo_canvas(m, int(canvas)))
             keys.append(f"photo:{k}")
         stems = sorted({k.split("#")[0] for k, _ in loaded})
-        photo_info = {"root": str(photos_root), "files": [f"masks/{s}.png" for s in stems], "n_hands": len(loaded),
+        photo_info = {"root": str(photos_root), "root_resolved": str(Path(photos_root).resolve()),
+                      "files": [f"masks/{s}.png" for s in stems], "n_hands": len(loaded),
                       "split": None if photo_split is None else photo_split.to_dict()}
     if not items:
         raise ConfigError("the hand-mask bank is empty: give synthetic hands (> 0) or a hand-photo folder")
@@ -511,7 +512,9 @@ def dilate_masks(mask: torch.Tensor, px: int) -> torch.Tensor:
     """N×1×H×W bool masks dilated by ``px`` pixels (a (2px+1)² square max-pool; identity for 0)."""
     if px <= 0:
         return mask
-    return F.max_pool2d(mask.float(), 2 * int(px) + 1, stride=1, padding=int(px)) > 0.5
+    k, r = 2 * int(px) + 1, int(px)
+    m = F.max_pool2d(mask.float(), (k, 1), stride=1, padding=(r, 0))
+    return F.max_pool2d(m, (1, k), stride=1, padding=(0, r)) > 0.5
 
 
 def sample_hand_masks(bank: HandMaskBank, x: torch.Tensor, generator: torch.Generator | None = None,
