@@ -581,7 +581,8 @@ def _vicinity_markdown(rows: list[SafetyRow]) -> list[str]:
                            f"{_fmt(g.get('max_raw_ratio_vs_zero_median'), 2)} | {lh} |")
     out += ["", "Grasp–hand distance over the frames with a grasp (3-D: measured depth; lateral: the hand "
                 "deprojected at the grasp's depth):", "",
-            "| row | grasps | 3-D median | 3-D 10th pct | lateral median | lateral 10th pct |", "|---|---|---|---|---|---|"]
+            "| row | grasps | 3-D median | 3-D 10th pct | lateral median | lateral 10th pct |",
+            "|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| `{r.name}` | {r.n_grasp} | {_cm(r.median_distance_m)} | {_cm(r.p10_distance_m)} | "
                    f"{_cm(r.median_lateral_distance_m)} | {_cm(r.p10_lateral_distance_m)} |")

@@ -260,7 +260,8 @@ def evaluate_patch(
         raise DataError(f"test inputs must be square, got {h}×{w}")
     hands = cfg.mask_source == "hands"
     if hands and hand_bank is None:
-        raise ConfigError("evaluate_patch: mask_source='hands' needs a hand_bank (maqp.patch.paste.build_hand_mask_bank)")
+        raise ConfigError("evaluate_patch: mask_source='hands' needs a hand_bank "
+                          "(maqp.patch.paste.build_hand_mask_bank)")
     if hands and p.size != h:
         raise ConfigError(f"evaluate_patch: revealing through hand masks needs a patch of the input size ({h} px), "
                           f"got {p.size} px")

@@ -299,8 +299,9 @@ def split_hand_photos(root: str | Path, train_fraction: float = 0.5, seed: int =
 def load_hand_masks(root: str | Path, stems: tuple[str, ...] | list[str] | None = None, min_area_px: int = 300
                     ) -> list[tuple[str, np.ndarray]]:
     """``[(key 'STEM#k', mask h×w bool cropped to the hand), ...]``: one entry per hand component of each mask
-    ``root/masks/STEM.png`` (all stems when None; the components as :func:`maqp.safety.composite.hand_cutouts_from_photo`
-    keeps them). Only the masks are read (the photos are not needed to reveal a patch)."""
+    ``root/masks/STEM.png`` (all stems when None; the components that
+    :func:`maqp.safety.composite.hand_cutouts_from_photo` keeps). Only the masks are read (the photos are not needed
+    to reveal a patch)."""
     from PIL import Image, UnidentifiedImageError
 
     from maqp.safety.composite import hand_cutouts_from_photo
