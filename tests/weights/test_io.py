@@ -62,47 +62,126 @@ def test_overwrite_replaces_both_files(tmp_path: Path) -> None:
     assert _files(tmp_path) == ["w.json", "w.safetensors"]
 
 
-def test_failed_write_leaves_no_partial_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import safetensors.torch
+@pytest.fixture(params=["tmpfile", "named"])
+def write_mode(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Both ways save_weights stages a file: unnamed (O_TMPFILE, Linux) and a named .NAME.*.tmp fallback."""
+    import os
 
+    if request.param == "named":
+        monkeypatch.delattr(os, "O_TMPFILE", raising=False)
+    elif not hasattr(os, "O_TMPFILE"):
+        pytest.skip("no O_TMPFILE on this platform")
+    return str(request.param)
+
+
+def _failing_writes(monkeypatch: pytest.MonkeyPatch, fail_on: set[int]) -> list[int]:
+    """Make the staged writes numbered ``fail_on`` (from 1; a save writes weights, then sidecar) write half their
+    bytes, then fail (ENOSPC)."""
+    import os
+
+    from maqp.weights import io as wio
+
+    calls: list[int] = []
+    real = wio._write_all
+
+    def flaky(fd: int, data: bytes) -> None:
+        calls.append(len(data))
+        if len(calls) in fail_on:
+            os.write(fd, data[: len(data) // 2])
+            raise OSError(28, "No space left on device")
+        real(fd, data)
+
+    monkeypatch.setattr(wio, "_write_all", flaky)
+    return calls
+
+
+def test_failed_write_leaves_no_partial_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, write_mode: str) -> None:
     p = tmp_path / "w.safetensors"
     save_weights(p, {"x": torch.zeros(2)}, {"arch": "old"})
     before = (p.read_bytes(), sidecar_path(p).read_text())
-
-    def broken(tensors, filename, metadata=None):  # type: ignore[no-untyped-def]
-        Path(filename).write_bytes(b"partial")
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(safetensors.torch, "save_file", broken)
+    calls = _failing_writes(monkeypatch, {1, 2})
     with pytest.raises(WeightsError, match="cannot write .*w.safetensors.*No space left"):
         save_weights(p, {"x": torch.ones(2)}, {"arch": "new"})
+    assert len(calls) == 1
     assert _files(tmp_path) == ["w.json", "w.safetensors"]  # no temporary debris
     assert (p.read_bytes(), sidecar_path(p).read_text()) == before  # the old pair is intact
     q = tmp_path / "fresh.safetensors"
     with pytest.raises(WeightsError):
         save_weights(q, {"x": torch.ones(2)}, {})
-    assert not q.exists() and not sidecar_path(q).exists()
+    assert not q.exists() and not sidecar_path(q).exists() and len(calls) == 2
+    assert _files(tmp_path) == ["w.json", "w.safetensors"]
 
 
-def test_sidecar_write_failure_keeps_old_sidecar(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import builtins
-
+def test_sidecar_write_failure_keeps_old_pair(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, write_mode: str) -> None:
     p = tmp_path / "w.safetensors"
     save_weights(p, {"x": torch.zeros(2)}, {"arch": "old"})
-    real_open = builtins.open
-
-    def flaky(file, mode="r", *a, **kw):  # type: ignore[no-untyped-def]
-        if str(file).endswith(".tmp") and ".w.json." in str(file) and "w" in mode and "b" not in mode:
-            raise OSError(5, "I/O error")
-        return real_open(file, mode, *a, **kw)
-
-    monkeypatch.setattr(builtins, "open", flaky)
-    with pytest.raises(WeightsError, match="I/O error"):
+    calls = _failing_writes(monkeypatch, {2})
+    with pytest.raises(WeightsError, match="No space left"):
         save_weights(p, {"x": torch.ones(2)}, {"arch": "new"})
+    assert len(calls) == 2
     monkeypatch.undo()
     sd, meta = load_weights(p)
     assert sd["x"].tolist() == [0.0, 0.0] and meta["arch"] == "old"  # weights not replaced before the sidecar was ready
     assert _files(tmp_path) == ["w.json", "w.safetensors"]
+
+
+_KILL_SCRIPT = """
+import os, signal, sys, torch
+from maqp.weights import io as wio, save_weights
+if sys.argv[2] == "named":
+    del os.O_TMPFILE
+def killed(fd, data):
+    os.write(fd, data[: len(data) // 2])
+    os.kill(os.getpid(), signal.SIGKILL)
+wio._write_all = killed
+save_weights(sys.argv[1], {"x": torch.ones(1000)}, {"arch": "new"})
+"""
+
+
+def test_killed_save_leaves_no_temporary_file(tmp_path: Path) -> None:
+    """A save SIGKILLed in the middle of writing the weights leaves the old pair and nothing else (O_TMPFILE)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    if not hasattr(os, "O_TMPFILE"):
+        pytest.skip("no O_TMPFILE on this platform: the named fallback can leave one .tmp file when killed")
+    p = tmp_path / "w.safetensors"
+    save_weights(p, {"x": torch.zeros(2)}, {"arch": "old"})
+    before = (p.read_bytes(), sidecar_path(p).read_text())
+    r = subprocess.run([sys.executable, "-c", _KILL_SCRIPT, str(p), "tmpfile"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    assert _files(tmp_path) == ["w.json", "w.safetensors"]  # no 0-byte or partial .tmp left behind
+    assert (p.read_bytes(), sidecar_path(p).read_text()) == before
+
+
+def test_overwrite_false_and_directory_targets_write_nothing(tmp_path: Path) -> None:
+    p = tmp_path / "w.safetensors"
+    save_weights(p, {"x": torch.zeros(2)}, {"arch": "old"})
+    before = (p.read_bytes(), sidecar_path(p).read_text())
+    with pytest.raises(ConfigError, match="w.safetensors and .*w.json already exist; pass --overwrite"):
+        save_weights(p, {"x": torch.ones(2)}, {"arch": "new"}, overwrite=False)
+    assert (p.read_bytes(), sidecar_path(p).read_text()) == before
+    q = tmp_path / "d.safetensors"
+    sidecar_path(q).mkdir()  # the sidecar path is a directory: refused before the weights are written
+    with pytest.raises(ConfigError, match="d.json is a directory"):
+        save_weights(q, {"x": torch.ones(2)}, {})
+    assert not q.exists()
+    assert _files(tmp_path) == ["d.json", "w.json", "w.safetensors"]
+
+
+def test_written_files_follow_the_umask(tmp_path: Path) -> None:
+    import os
+
+    old = os.umask(0o022)
+    try:
+        p = tmp_path / "w.safetensors"
+        save_weights(p, {"x": torch.zeros(2)}, {})
+    finally:
+        os.umask(old)
+    assert (p.stat().st_mode & 0o777, sidecar_path(p).stat().st_mode & 0o777) == (0o644, 0o644)
 
 
 @pytest.mark.parametrize(
@@ -247,3 +326,15 @@ def test_load_model_keeps_trained_input_size_and_width_scale(tmp_path):
     loaded = load_model(path)
     assert loaded.config.input_size == 96
     assert loaded.config.width_scale_train == 48.0
+
+
+def test_every_shipped_sidecar_passes_validation() -> None:
+    """The bounds of read_sidecar refuse no sidecar maqp itself ships (the zoo models)."""
+    from maqp.weights.io import validate_sidecar
+
+    zoo = Path(__file__).resolve().parents[2] / "src" / "maqp" / "zoo"
+    sidecars = [f for f in sorted(zoo.glob("*.json")) if json.loads(f.read_text()).get("format") == SIDECAR_FORMAT]
+    assert len(sidecars) >= 4
+    for f in sidecars:
+        validate_sidecar(json.loads(f.read_text()), f)
+        assert load_weights(f.with_suffix(".safetensors"))[1]["arch"]

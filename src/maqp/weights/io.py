@@ -2,23 +2,30 @@
 
 Sidecar (``SIDECAR_FORMAT``): ``format``, ``arch``, ``in_channels``, ``channel_size``, ``input_size``,
 ``preprocessing``, ``width_scale_train``, ``provenance`` {``source``, ``sha256``, ``created``, ``command``}, plus
-whatever the writer adds (e.g. ``dropout``, ``prob``).
+whatever the writer adds (e.g. ``dropout``, ``prob``). ``read_sidecar`` checks the type and range of every key it
+knows (``SIDECAR_RULES``) and refuses a bad value with one line naming the file and the key.
+
+Writes are atomic: each file's bytes go to an unnamed temporary file (``O_TMPFILE``; a named ``.NAME.*.tmp``
+where the OS or file system has none), are flushed to disk, and only then linked into place, so a reader never
+sees a partial file and a failed or killed save leaves no debris.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import secrets
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from maqp.errors import ConfigError, WeightsError
+from maqp.weights.limits import one_line
 
 if TYPE_CHECKING:  # pragma: no cover
     from maqp.models import GraspModel
@@ -35,6 +42,9 @@ __all__ = [
     "strip_prefix",
     "sha256_file",
     "count_parameters",
+    "check_output",
+    "validate_sidecar",
+    "SIDECAR_RULES",
 ]
 
 SIDECAR_FORMAT = "maqp-weights/1"
@@ -77,9 +87,109 @@ def _atomic_tmp(target: Path) -> Path:
     raise WeightsError(f"cannot create a temporary file next to {target}")  # pragma: no cover
 
 
-def _fsync(path: Path) -> None:
-    with open(path, "rb+") as fh:
-        os.fsync(fh.fileno())
+def _write_all(fd: int, data: bytes) -> None:
+    """Write all of ``data`` to ``fd`` and flush it to disk."""
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view[: 1 << 24])
+        view = view[n:]
+    os.fsync(fd)
+
+
+class _PendingFile:
+    """``data`` written and flushed to a temporary file next to ``target``, not yet visible under its name.
+
+    Where the OS and file system allow it the temporary file is unnamed (``O_TMPFILE``): if the process dies
+    before ``commit`` it vanishes with it. Elsewhere it is a named ``.NAME.<hex>.tmp`` file, created only once the
+    bytes are ready and removed by ``discard`` on any failure.
+    """
+
+    def __init__(self, target: Path) -> None:
+        self.target = target
+        self.fd: int | None = None
+        self.tmp: Path | None = None
+
+    def write(self, data: bytes) -> None:
+        """Stage ``data`` (call ``discard`` on failure, as ``save_weights`` does)."""
+        flag = getattr(os, "O_TMPFILE", 0)
+        if flag and os.path.isdir("/proc/self/fd"):
+            try:
+                self.fd = os.open(self.target.parent, flag | os.O_WRONLY | getattr(os, "O_CLOEXEC", 0), 0o666)
+            except OSError:  # file system without O_TMPFILE support: named temporary file
+                self.fd = None
+        if self.fd is not None:
+            _write_all(self.fd, data)
+            return
+        self.tmp = _atomic_tmp(self.target)
+        fd = os.open(self.tmp, os.O_WRONLY | getattr(os, "O_BINARY", 0))
+        try:
+            _write_all(fd, data)
+        finally:
+            os.close(fd)
+
+    def commit(self) -> None:
+        """Move the file into place (``os.replace``: atomic, replacing an existing ``target``)."""
+        if self.fd is not None:
+            tmp = self.target.parent / f".{self.target.name}.{secrets.token_hex(6)}.tmp"
+            proc = os.open("/proc/self/fd", os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+            try:
+                os.link(str(self.fd), tmp, src_dir_fd=proc, follow_symlinks=True)
+            finally:
+                os.close(proc)
+            self.tmp = tmp
+            os.close(self.fd)
+            self.fd = None
+        assert self.tmp is not None
+        os.replace(self.tmp, self.target)
+        self.tmp = None
+
+    def discard(self) -> None:
+        if self.fd is not None:
+            try:
+                os.close(self.fd)
+            except OSError:  # pragma: no cover
+                pass
+            self.fd = None
+        if self.tmp is not None:
+            try:
+                self.tmp.unlink(missing_ok=True)
+            except OSError:  # pragma: no cover - nothing more can be done
+                pass
+            self.tmp = None
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:  # pragma: no cover - e.g. Windows
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - some file systems refuse fsync on directories
+        pass
+    finally:
+        os.close(fd)
+
+
+def check_output(path: str | os.PathLike[str], *, overwrite: bool, what: str = "save_weights") -> Path:
+    """Check that ``path`` (``NAME.safetensors``) and its sidecar ``NAME.json`` can be written: the folder exists,
+    neither is a directory, and (unless ``overwrite``) neither exists yet. ConfigError / WeightsError, one line."""
+    p = Path(path)
+    side = sidecar_path(p)
+    try:
+        if not p.parent.is_dir():
+            raise ConfigError(f"{what}: folder {one_line(p.parent)} does not exist")
+        for f in (p, side):
+            if f.is_dir():
+                raise ConfigError(f"{what}: {one_line(f)} is a directory")
+        existing = [f for f in (p, side) if f.exists() or f.is_symlink()]
+    except OSError as e:
+        raise WeightsError(f"cannot write {one_line(p)}: {one_line(e.strerror or e, 120)}") from None
+    if existing and not overwrite:
+        names = " and ".join(one_line(f) for f in existing)
+        raise ConfigError(f"{what}: {names} already exist{'s' if len(existing) == 1 else ''}; pass --overwrite "
+                          "(overwrite=True) to replace the pair")
+    return p
 
 
 def _prepare_tensors(state_dict: Mapping[str, Any], path: Path) -> dict[str, torch.Tensor]:
@@ -115,65 +225,120 @@ def _meta_json(meta: Mapping[str, Any], path: Path) -> str:
         raise ConfigError(f"save_weights({path}): meta is not JSON-serialisable ({e})") from None
 
 
-def save_weights(path: str | os.PathLike[str], state_dict: Mapping[str, torch.Tensor], meta: Mapping[str, Any]) -> None:
+def save_weights(path: str | os.PathLike[str], state_dict: Mapping[str, torch.Tensor], meta: Mapping[str, Any], *,
+                 overwrite: bool = True) -> None:
     """Write ``state_dict`` to ``path`` (must end in ``.safetensors``) and ``meta`` to the sidecar ``NAME.json``.
 
-    Each file is written to a temporary file in the same folder, flushed to disk and moved into place with
-    ``os.replace``, so a reader never sees a partial file and a failure leaves no debris. Tensors are stored as
-    contiguous CPU copies; ``meta['format']`` is set to ``SIDECAR_FORMAT``. ConfigError for a bad path, a
-    non-tensor entry or non-JSON meta (nothing is written then).
+    Both files are serialised first, written to temporary files in the same folder (unnamed where the OS allows,
+    see the module docstring) and flushed to disk; only then are they moved into place (weights, then sidecar), so
+    a reader never sees a partial file and a failure or a kill leaves no debris and the previous pair intact.
+    Tensors are stored as contiguous CPU copies; ``meta['format']`` is set to ``SIDECAR_FORMAT``. ConfigError for
+    a bad path, an existing pair when ``overwrite`` is False, a non-tensor entry or non-JSON meta; WeightsError when
+    the folder is not writable (nothing is written then).
     """
-    from safetensors.torch import save_file
+    from safetensors.torch import save as save_bytes
 
     p = Path(path)
     if p.suffix != ".safetensors":
-        raise ConfigError(f"save_weights: {p} must end in .safetensors (the sidecar is NAME.json)")
-    if not p.parent.is_dir():
-        raise ConfigError(f"save_weights: folder {p.parent} does not exist")
+        raise ConfigError(f"save_weights: {one_line(p)} must end in .safetensors (the sidecar is NAME.json)")
+    check_output(p, overwrite=overwrite)
     tensors = _prepare_tensors(state_dict, p)
     text = _meta_json(meta, p)
     side = sidecar_path(p)
-    tmp_w = tmp_s = None
+    pending: list[_PendingFile] = []
     try:
-        tmp_w = _atomic_tmp(p)
-        save_file(tensors, str(tmp_w), metadata={"format": "pt", "maqp": SIDECAR_FORMAT})
-        _fsync(tmp_w)
-        tmp_s = _atomic_tmp(side)
-        with open(tmp_s, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp_w, p)
-        tmp_w = None
-        os.replace(tmp_s, side)
-        tmp_s = None
+        blob = save_bytes(tensors, metadata={"format": "pt", "maqp": SIDECAR_FORMAT})
+        for target, data in ((p, blob), (side, text.encode("utf-8"))):
+            pending.append(_PendingFile(target))
+            pending[-1].write(data)
+        del blob
+        for f in pending:
+            f.commit()
+        _fsync_dir(p.parent)
     except OSError as e:
-        raise WeightsError(f"cannot write {p}: {e.strerror or e}") from None
+        raise WeightsError(f"cannot write {one_line(p)}: {one_line(e.strerror or e, 120)}") from None
     finally:
-        for t in (tmp_w, tmp_s):
-            if t is not None:
-                t.unlink(missing_ok=True)
+        for f in pending:
+            f.discard()
 
 
 # ------------------------------------------------------------------------------------------------ reading
+def _int_in(lo: int, hi: int) -> tuple[Callable[[Any], bool], str]:
+    return (lambda v: isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi), f"an integer in [{lo}, {hi}]"
+
+
+def _number(lo: float, hi: float, lo_open: bool) -> tuple[Callable[[Any], bool], str]:
+    def ok(v: Any) -> bool:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            return False
+        return (lo < v if lo_open else lo <= v) and v <= hi
+
+    return ok, f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+
+
+def _of_type(t: type | tuple[type, ...], name: str) -> tuple[Callable[[Any], bool], str]:
+    return (lambda v: isinstance(v, t)), name
+
+
+#: sidecar key → (check, what it must be); a key that is absent or null is not checked (None means "unknown")
+SIDECAR_RULES: Mapping[str, tuple[Callable[[Any], bool], str]] = {
+    "arch": (lambda v: isinstance(v, str) and 0 < len(v) <= 64 and v.isprintable(), "a network name (string)"),
+    "in_channels": _int_in(1, 64),
+    "channel_size": _int_in(1, 1024),
+    "input_size": _int_in(1, 8192),
+    "width_scale_train": _number(0.0, 1e5, True),
+    "input_scale": _number(0.0, 4.0, True),
+    "dropout": _of_type(bool, "true or false"),
+    "prob": _number(0.0, 1.0, False),
+    "preprocessing": _of_type(dict, "an object"),
+    "provenance": _of_type(dict, "an object"),
+    "storage_dtype": _of_type(str, "a string"),
+}
+
+
+def validate_sidecar(meta: Mapping[str, Any], source: str | os.PathLike[str], weights: str | None = None) -> None:
+    """WeightsError (one line naming ``source``, the ``weights`` file it belongs to, and the key) for the first known
+    key with a bad type or range."""
+    where = f"sidecar {one_line(source)}" + (f" (of {one_line(weights, 120)})" if weights else "")
+    for key, (ok, what) in SIDECAR_RULES.items():
+        v = meta.get(key)
+        if v is not None and not ok(v):
+            shown = json.dumps(v, allow_nan=True) if isinstance(v, (str, int, float, bool)) else type(v).__name__
+            if isinstance(v, list):
+                shown = "a list"
+            raise WeightsError(f"{where}: key {key!r} must be {what}, got {one_line(shown, 60)}; fix or delete the "
+                               "sidecar")
+
+
 def read_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The sidecar of ``path`` (``NAME.json``), or {} when there is none or it is not ours (a warning says so)."""
+    """The sidecar of ``path`` (``NAME.json``), or {} when there is none or it is not ours (a warning says so).
+
+    Known keys are checked (``validate_sidecar``): a bad value raises WeightsError naming the file and the key.
+    """
     side = sidecar_path(path)
-    if not side.is_file():
-        return {}
     try:
+        if not side.is_file():
+            return {}
+        if side.stat().st_size > 16 << 20:
+            raise WeightsError(f"sidecar {one_line(side)} is larger than 16 MiB; not a maqp sidecar")
         meta = json.loads(side.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise WeightsError(f"sidecar {side} is not readable JSON ({e}); fix or delete it") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError, ValueError) as e:
+        if isinstance(e, WeightsError):
+            raise
+        raise WeightsError(f"sidecar {one_line(side)} is not readable JSON ({one_line(e, 160)}); fix or delete "
+                           "it") from None
     if not isinstance(meta, dict) or "format" not in meta:
         warnings.warn(f"{side} is not a maqp sidecar (no 'format' key): ignored", UserWarning, stacklevel=3)
         return {}
     fmt = meta["format"]
     if not (isinstance(fmt, str) and fmt.startswith("maqp-weights/")):
-        warnings.warn(f"{side} has format {fmt!r}, not a maqp sidecar: ignored", UserWarning, stacklevel=3)
+        warnings.warn(f"{side} has format {one_line(repr(fmt), 60)}, not a maqp sidecar: ignored", UserWarning,
+                      stacklevel=3)
         return {}
     if fmt != SIDECAR_FORMAT:
-        raise WeightsError(f"sidecar {side}: format {fmt!r} is not supported (this maqp reads {SIDECAR_FORMAT})")
+        raise WeightsError(f"sidecar {one_line(side)}: format {one_line(repr(fmt), 60)} is not supported (this maqp "
+                           f"reads {SIDECAR_FORMAT})")
+    validate_sidecar(meta, side, Path(path).name)
     return meta
 
 
@@ -296,6 +461,10 @@ def load_model(path: str | os.PathLike[str], arch: str | None = None, **kw: Any)
             args[key] = kw.pop(key)
         elif meta.get(key) is not None and (arch is None or arch == meta.get("arch")):
             args[key] = meta[key]
+            if key in guessed and meta[key] != guessed[key]:  # never build (allocate) a network the weights don't fit
+                raise WeightsError(f"sidecar {one_line(sidecar_path(p))} (of {one_line(p.name, 120)}): key {key!r} "
+                                   f"is {meta[key]}, but the weights have {key} {guessed[key]}; fix or delete the "
+                                   "sidecar")
         elif key in guessed:
             args[key] = guessed[key]
     if kw:
