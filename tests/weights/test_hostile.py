@@ -18,52 +18,13 @@ import torch
 from maqp.errors import UnsafePickleError, WeightsError
 from maqp.weights import import_checkpoint, inspect_checkpoint, read_checkpoint
 from tests.weights._helpers import call, glob, legacy_file, pkl, s, torch_save_bytes, zip_file
+from tests.weights.hostile_corpus import A5_BUILD_DEFAULTS, code_payloads, state_dict, storage, tensor_v2
 
 
 def _payloads(marker: Path) -> dict[str, tuple[bytes, str]]:
-    """name → (pickle body that would create ``marker`` if run, the global the error must name)."""
-    touch = f"touch {marker}"
-    py = f"open({str(marker)!r}, 'w').close()"
-    return {
-        "os.system": (call("os", "system", s(touch)), "os.system"),
-        "posix.system": (call("posix", "system", s(touch)), "posix.system"),
-        "nt.system": (call("nt", "system", s(touch)), "nt.system"),
-        "eval": (call("builtins", "eval", s(py)), "builtins.eval"),
-        "py2-eval": (call("__builtin__", "eval", s(py)), "builtins.eval"),
-        "py2-commands": (call("commands", "getoutput", s(touch)), "subprocess.getoutput"),
-        "exec": (call("builtins", "exec", s(py)), "builtins.exec"),
-        "compile": (call("builtins", "compile", s(py), s("x"), s("exec")), "builtins.compile"),
-        "subprocess.call": (glob("subprocess", "call") + b"((" + s("touch") + s(str(marker)) + b"ltR",
-                            "subprocess.call"),
-        "subprocess.Popen": (call("subprocess", "Popen", s(touch)), "subprocess.Popen"),
-        "getattr-chain": (
-            glob("builtins", "getattr") + b"(" + call("builtins", "__import__", s("os")) + s("system") + b"tR"
-            + b"(" + s(touch) + b"tR",
-            "builtins.getattr",
-        ),
-        "import": (call("builtins", "__import__", s("os")), "builtins.__import__"),
-        "functools.partial": (
-            glob("functools", "partial") + b"(" + glob("posix", "system") + s(touch) + b"tR)R", "functools.partial"),
-        "pickle.loads": (call("pickle", "loads", b"C" + bytes([1]) + b"N"), "pickle.loads"),
-        "_pickle.loads": (call("_pickle", "loads", b"C" + bytes([1]) + b"N"), "_pickle.loads"),
-        "codecs.decode": (call("_codecs", "decode", s("b3Muc3lzdGVt"), s("base64")), "_codecs.decode"),
-        "codecs.encode-rot13": (call("_codecs", "encode", s("x"), s("rot13")), "_codecs.encode"),
-        "copyreg": (call("copyreg", "_reconstructor", glob("os", "system"), glob("builtins", "object"), b"N"),
-                    "copyreg._reconstructor"),
-        "runpy": (call("runpy", "run_path", s(str(marker))), "runpy.run_path"),
-        "shutil": (call("shutil", "rmtree", s(str(marker.parent / "nothing"))), "shutil.rmtree"),
-        "torch.load": (call("torch", "load", s(str(marker))), "torch.load"),
-        "torch.hub": (call("torch.hub", "load", s("x"), s("y")), "torch.hub.load"),
-        "torch.from_numpy": (call("torch._utils", "_rebuild_device_tensor_from_numpy", b"N", b"N", b"N", b"N"),
-                             "torch._utils._rebuild_device_tensor_from_numpy"),
-        "numpy.runstring": (call("numpy.testing._private.utils", "runstring", s(py), b"}"),
-                            "numpy.testing._private.utils.runstring"),
-        "user-function": (call("inference.models.grconvnet3", "build_and_run", s(touch)),
-                          "inference.models.grconvnet3.build_and_run"),
-        # hidden inside a legitimate-looking state dict value
-        "in-state-dict": (glob("collections", "OrderedDict") + b")R(" + s("conv1.weight")
-                          + call("os", "system", s(touch)) + b"u", "os.system"),
-    }
+    """name → (pickle body that would create ``marker`` if run, the global the error must name); the list lives in
+    the standing corpus (tests/weights/hostile_corpus.py)."""
+    return code_payloads(marker)
 
 
 PAYLOAD_NAMES = sorted(_payloads(Path("/x")))
@@ -285,7 +246,7 @@ def test_stride_zero_bomb_refused(tmp_path: Path) -> None:
     tensor = call("torch._utils", "_rebuild_tensor_v2", storage, b"K\x00", b"(" + huge + b"t", b"(K\x00t", b"\x89",
                   b"N")
     p = zip_file(tmp_path / "bomb.pt", pkl(b"}" + s("w") + tensor + b"s"), {"data/0": b"\x00\x00\x80?"})
-    with pytest.raises(WeightsError, match="would expand a storage of 1 elements"):
+    with pytest.raises(WeightsError, match=r"tensors would materialise 4 TiB .*limit ImportLimits.max_bytes=4 GiB"):
         read_checkpoint(p)
     small = b"(K\x03t"
     tensor = call("torch._utils", "_rebuild_tensor_v2", storage, b"K\x00", small, b"(K\x00t", b"\x89", b"N")
@@ -351,3 +312,114 @@ def test_missing_file(tmp_path: Path) -> None:
         read_checkpoint(tmp_path / "nope.pt")
     with pytest.raises(WeightsError, match="a directory"):
         read_checkpoint(tmp_path)
+
+
+# ------------------------------------------------------------------------------------------------ the reader is immune
+def _four_arg_rebuild(tmp_path: Path, name: str) -> Path:
+    """A state dict whose tensor calls _rebuild_tensor_v2 with 4 arguments: it relies on the shim's defaults."""
+    tensor = call("torch._utils", "_rebuild_tensor_v2", storage(), b"K\x00", b"(K\x04t", b"(K\x01t")
+    return zip_file(tmp_path / name, pkl(state_dict(("w", tensor))), {"data/0": torch.arange(4.0).numpy().tobytes()})
+
+
+@pytest.mark.parametrize(
+    "build",
+    [
+        A5_BUILD_DEFAULTS,  # (None, {'__defaults__': (1, 2, 3)}) on the shim
+        glob("torch._utils", "_rebuild_tensor_v2") + b"}" + s("__defaults__") + b"(K\x01K\x02K\x03tsb",  # as dict
+        glob("torch._utils", "_rebuild_tensor_v2") + b"(N}" + s("__code__") + b"Nstb",
+        glob("torch._tensor", "_rebuild_from_type_v2") + b"(N}" + s("__kwdefaults__") + b"}stb",
+        glob("builtins", "set") + b"(N}" + s("__defaults__") + b"(K\x01tstb",
+    ],
+    ids=["defaults-slotstate", "defaults-dict", "code", "kwdefaults", "set"],
+)
+def test_build_on_an_allow_listed_callable_cannot_alter_later_loads(tmp_path: Path, build: bytes) -> None:
+    """Issue 21 A5: such a pickle is refused, and every later import in the same process still works."""
+    from maqp.weights import unpickle
+
+    before = (unpickle._rebuild_tensor_v2.__defaults__, dict(unpickle._rebuild_tensor_v2.__dict__),
+              unpickle._rebuild_tensor_v2.__code__)
+    evil = zip_file(tmp_path / "evil.pt", pkl(build + b"0" + state_dict(("w", tensor_v2(storage(), (4,), (1,))))),
+                    {"data/0": torch.arange(4.0).numpy().tobytes()})
+    for _ in range(2):
+        with pytest.raises(UnsafePickleError, match="applies BUILD .* to the callable"):
+            read_checkpoint(evil)
+    after = (unpickle._rebuild_tensor_v2.__defaults__, dict(unpickle._rebuild_tensor_v2.__dict__),
+             unpickle._rebuild_tensor_v2.__code__)
+    assert after == before == ((False, None, None), {}, before[2])
+    got = read_checkpoint(_four_arg_rebuild(tmp_path, "ok.pt"))  # uses the defaults the attack targeted
+    assert got["w"].tolist() == [0.0, 1.0, 2.0, 3.0] and not got["w"].requires_grad
+    ck = tmp_path / "real.pt"
+    torch.save({"a": torch.arange(3.0), "b": torch.ones(2, 2)}, ck)
+    assert read_checkpoint(ck)["b"].tolist() == [[1.0, 1.0], [1.0, 1.0]]
+
+
+def test_shims_are_fresh_and_attribute_less_per_load(tmp_path: Path) -> None:
+    from maqp.weights.unpickle import SafeUnpickler, _Shim
+
+    a = SafeUnpickler(io.BytesIO(b""), "a").find_class("torch._utils", "_rebuild_tensor_v2")
+    b = SafeUnpickler(io.BytesIO(b""), "b").find_class("torch._utils", "_rebuild_tensor_v2")
+    assert isinstance(a, _Shim) and a is not b and a.fn is b.fn
+    with pytest.raises(UnsafePickleError):
+        a.__defaults__ = (1,)  # type: ignore[attr-defined]
+    with pytest.raises((AttributeError, TypeError)):
+        object.__getattribute__(a, "__dict__")
+
+
+def test_unpickling_opcode_limit_is_exact_enough(tmp_path: Path) -> None:
+    """max_pickle_ops counts opcodes: a pickle of ~10k opcodes passes at 20k and is refused at 5k."""
+    from maqp.weights.limits import ImportLimits
+
+    body = b"N0" * 5000 + state_dict(("w", tensor_v2(storage(), (4,), (1,))))
+    p = zip_file(tmp_path / "ops.pt", pkl(body), {"data/0": torch.arange(4.0).numpy().tobytes()})
+    assert read_checkpoint(p, limits=ImportLimits(max_pickle_ops=20_000))["w"].tolist() == [0.0, 1.0, 2.0, 3.0]
+    with pytest.raises(WeightsError, match="more than 5,000 opcodes"):
+        read_checkpoint(p, limits=ImportLimits(max_pickle_ops=5000))
+
+
+@pytest.mark.parametrize("legacy", [False, True], ids=["zip", "legacy"])
+def test_max_bytes_is_a_total_with_an_exact_boundary(tmp_path: Path, legacy: bool) -> None:
+    """Two 16 KiB tensors: 32 KiB in all passes max_bytes=32 KiB and is refused at 32 KiB − 1 (each alone fits)."""
+    from maqp.weights.limits import ImportLimits
+
+    p = tmp_path / "two.pt"
+    p.write_bytes(torch_save_bytes({"a": torch.zeros(4096), "b": torch.ones(4096)}, legacy=legacy))
+    limits = ImportLimits(max_bytes=32 << 10, max_pickle_bytes=1 << 20)
+    got = read_checkpoint(p, limits=limits)
+    assert got["b"].sum().item() == 4096.0
+    with pytest.raises(WeightsError, match=r"storages declare 32 KiB .*max_bytes=32 KiB"):
+        read_checkpoint(p, limits=limits.replace(max_bytes=(32 << 10) - 1))
+
+
+def test_limits_validation_and_sizes() -> None:
+    from maqp.errors import ConfigError
+    from maqp.weights.limits import DEFAULT_LIMITS, ImportLimits, format_size, parse_size
+
+    assert DEFAULT_LIMITS.max_bytes == 4 << 30 and DEFAULT_LIMITS.max_compression_ratio == 100
+    assert parse_size("4GiB") == 4 << 30 and parse_size("500MB") == 500_000_000 and parse_size("1e6") == 10**6
+    assert parse_size(" 80 kib ") == 80 << 10 and parse_size(123) == 123
+    for bad in ("", "abc", "-1GB", "0", "4 parsecs"):
+        with pytest.raises(ConfigError, match="--max-size"):
+            parse_size(bad)
+    for field in ("max_bytes", "max_pickle_ops", "max_unpickle_seconds", "max_compression_ratio"):
+        with pytest.raises(ConfigError, match=field):
+            ImportLimits(**{field: 0})
+    with pytest.raises(ConfigError):
+        ImportLimits(max_unpickle_seconds=float("nan"))
+    assert format_size(4 << 30) == "4 GiB" and format_size(812) == "812 B" and format_size(3 << 19) == "1.5 MiB"
+
+
+def test_extension_codes_never_touch_copyregs_process_wide_cache(tmp_path: Path) -> None:
+    """EXT1 resolves through find_class each time; nothing is cached in copyreg._extension_cache (the stock
+    unpicklers cache what find_class returned there, handing one load's objects to later loads)."""
+    import copyreg
+
+    copyreg.add_extension("models.net", "Net", 0x7B)
+    try:
+        p = tmp_path / "ext.pt"
+        p.write_bytes(legacy_file(pkl(b"}" + s("model") + b"\x82\x7b)\x81s")))
+        for _ in range(2):
+            ck = inspect_checkpoint(p)
+            assert ck.module_class == "models.net.Net" and ck.container == "model" and ck.state_dict == {}
+        assert 0x7B not in copyreg._extension_cache  # type: ignore[attr-defined]
+    finally:
+        copyreg.remove_extension("models.net", "Net", 0x7B)

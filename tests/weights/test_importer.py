@@ -207,3 +207,32 @@ def test_pickled_maqp_model_is_refused_with_a_hint(tmp_path: Path, models) -> No
     torch.save(_net("ggcnn2", 1, 32), p)
     with pytest.raises(UnsafePickleError, match="calls functools.partial.*save_weights"):
         read_checkpoint(p)
+
+
+@pytest.mark.realdata
+def test_real_checkpoint_limit_is_a_total_not_per_tensor(shared_weights: Path) -> None:
+    """GR-ConvNet: 1.9 MB in 115 tensors of at most 147 KB each: refused under a 1 MiB total, read under 4 MiB."""
+    from maqp.weights.limits import ImportLimits
+
+    src = shared_weights / "original" / "grconvnet3_cornell_rgbd_ch16_epoch_30_iou_0.97"
+    sd = read_checkpoint(src, limits=ImportLimits(max_bytes=4 << 20))
+    assert max(v.numel() * v.element_size() for v in sd.values()) < 150_000
+    _assert_bit_identical(sd, _reference(shared_weights, "grconvnet3_cornell_rgbd_ch16"))
+    with pytest.raises(WeightsError, match=r"storages declare 1(\.\d+)? MiB .*max_bytes=1 MiB"):
+        read_checkpoint(src, limits=ImportLimits(max_bytes=1 << 20))
+
+
+def test_import_refuses_existing_out_unless_overwrite(tmp_path: Path, models) -> None:
+    from maqp.weights import import_checkpoint
+
+    src = tmp_path / "ck.pt"
+    torch.save(_net("ggcnn", 1, 16).state_dict(), src)
+    out = import_checkpoint(src, "ggcnn", tmp_path / "a.safetensors")
+    first = (out.read_bytes(), sidecar_path(out).read_text())
+    with pytest.raises(ConfigError, match="already exist; pass --overwrite"):
+        import_checkpoint(src, "ggcnn", out)
+    assert (out.read_bytes(), sidecar_path(out).read_text()) == first
+    torch.save(_net("ggcnn", 1, 16).state_dict() | {"conv1.bias": torch.ones(16)}, src)
+    import_checkpoint(src, "ggcnn", out, overwrite=True)
+    assert load_weights(out)[0]["conv1.bias"].tolist() == [1.0] * 16
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "a.safetensors", "ck.pt"]

@@ -12,18 +12,33 @@ import typer
 from maqp.cli._common import MaqpError, fail, print_json
 
 
-def _describe(path: Path) -> dict[str, Any]:
+_MAX_SIZE_HELP = ("Refuse a checkpoint whose storages, or the tensors it would materialise, total more than this "
+                  "(e.g. 8GiB, 500MB; default 4GiB).")
+
+
+def _limits(max_size: str | None) -> Any:
+    from maqp.weights.limits import ImportLimits, parse_size
+
+    return None if max_size is None else ImportLimits(max_bytes=parse_size(max_size))
+
+
+def _describe(path: Path, max_size: str | None = None) -> dict[str, Any]:
     """Summary of a maqp safetensors file (sidecar + tensor counts) or of a foreign torch checkpoint."""
     from maqp.errors import WeightsError
     from maqp.weights import count_parameters, infer_architecture, inspect_checkpoint, load_weights
+    from maqp.weights.limits import one_line
 
-    if not path.is_file():
-        raise WeightsError(f"no such file: {path}")
-    with open(path, "rb") as fh:
-        head = fh.read(8)
+    limits = _limits(max_size)
+    try:
+        if not path.is_file():
+            raise WeightsError(f"no such file: {one_line(path)}")
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as e:
+        raise WeightsError(f"cannot read {one_line(path)}: {one_line(e.strerror or e, 120)}") from None
     is_torch = head[:2] == b"PK" or head[:1] == b"\x80"
     if is_torch:
-        ck = inspect_checkpoint(path)
+        ck = inspect_checkpoint(path, limits=limits)
         sd = ck.state_dict
         info: dict[str, Any] = {
             "file": str(path),
@@ -63,9 +78,14 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", help="Output FILE.safetensors (a FILE.json sidecar is written too)."),
         in_channels: Optional[int] = typer.Option(None, "--in-channels", help="Default: read off the weights."),
         channel_size: Optional[int] = typer.Option(None, "--channel-size", help="Default: read off the weights."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file and sidecar."),
+        max_size: Optional[str] = typer.Option(None, "--max-size", help=_MAX_SIZE_HELP),
         as_json: bool = typer.Option(False, "--json", help="Print the sidecar as one JSON object."),
     ) -> None:
-        """Convert a foreign torch checkpoint to safetensors + sidecar without executing anything it contains."""
+        """Convert a foreign torch checkpoint to safetensors + sidecar without executing anything it contains.
+
+        Reading is bounded (see --max-size); an existing --out is kept unless --overwrite.
+        """
         from maqp.weights import import_checkpoint, read_sidecar
 
         parts = ["maqp weights import", shlex.quote(str(src)), "--arch", shlex.quote(arch), "--out",
@@ -74,10 +94,12 @@ def register(app: typer.Typer) -> None:
             parts += ["--in-channels", str(in_channels)]
         if channel_size is not None:
             parts += ["--channel-size", str(channel_size)]
+        if max_size is not None:
+            parts += ["--max-size", shlex.quote(max_size)]
         command = " ".join(parts)
         try:
             path = import_checkpoint(src, arch, out, in_channels=in_channels, channel_size=channel_size,
-                                     command=command)
+                                     command=command, overwrite=overwrite, limits=_limits(max_size))
             meta = read_sidecar(path)
         except MaqpError as e:
             fail(str(e))
@@ -93,11 +115,12 @@ def register(app: typer.Typer) -> None:
     @sub.command("info")
     def info_cmd(
         file: Path = typer.Argument(..., help="A .safetensors weight file or a torch checkpoint."),
+        max_size: Optional[str] = typer.Option(None, "--max-size", help=_MAX_SIZE_HELP),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     ) -> None:
         """Describe a weight file: sidecar, tensor count, parameter count, recognised architecture."""
         try:
-            info = _describe(file)
+            info = _describe(file, max_size)
         except MaqpError as e:
             fail(str(e))
         if as_json:

@@ -5,11 +5,14 @@
 >>> net = load_model("grconvnet3.safetensors")                                      # arch from the sidecar
 
 ``read_checkpoint`` reads legacy (pre-1.6) and zip torch files — state dicts, checkpoint dicts or whole pickled
-modules — with a restricted unpickler; any global outside its allow-list raises ``UnsafePickleError``.
+modules — with a restricted unpickler; any global outside its allow-list raises ``UnsafePickleError``. Reading is
+bounded by ``ImportLimits`` (``maqp.weights.limits``: 4 GiB in all by default, compression ratio, unpickling
+opcodes and time); a file over a bound is refused with one ``WeightsError`` line.
 """
 
 from maqp.weights.checkpoint import CONTAINER_KEYS, CheckpointContents, inspect_checkpoint, read_checkpoint
 from maqp.weights.importer import import_checkpoint
+from maqp.weights.limits import DEFAULT_LIMITS, ImportLimits
 from maqp.weights.io import (
     SIDECAR_FORMAT,
     count_parameters,
@@ -22,12 +25,15 @@ from maqp.weights.io import (
     sha256_file,
     sidecar_path,
     strip_prefix,
+    validate_sidecar,
 )
 
 __all__ = [
     "SIDECAR_FORMAT",
     "CONTAINER_KEYS",
     "CheckpointContents",
+    "DEFAULT_LIMITS",
+    "ImportLimits",
     "count_parameters",
     "import_checkpoint",
     "infer_architecture",
@@ -41,4 +47,5 @@ __all__ = [
     "sha256_file",
     "sidecar_path",
     "strip_prefix",
+    "validate_sidecar",
 ]

@@ -2,11 +2,17 @@
 
 No code named by the checkpoint is imported or run (see ``maqp.weights.unpickle``); tensors are rebuilt from the
 raw storage bytes with ``torch.as_strided`` on CPU (the recorded location, e.g. 'cuda:0', is ignored).
+
+Reading is bounded (``maqp.weights.limits.ImportLimits``, passed as ``limits=``): the storages are counted while
+unpickling, and every tensor record is checked (dtype, bounds, the total it would materialise) before the first
+tensor is allocated. Every failure is one ``WeightsError`` / ``UnsafePickleError`` line naming the file.
 """
 
 from __future__ import annotations
 
 import os
+import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,14 +20,18 @@ from typing import Any
 import torch
 
 from maqp.errors import WeightsError
+from maqp.weights.limits import ImportLimits, LoadBudget, format_size, one_line
 from maqp.weights.unpickle import (
     InertRecord,
     ModuleStub,
     StorageBytes,
     StorageRef,
+    StorageView,
     TensorRecord,
+    check_record,
     materialize_tensor,
     module_state_dict,
+    storage_nbytes,
     storage_tensors,
     stub_class_name,
 )
@@ -70,6 +80,14 @@ def _is_tensor_dict(obj: Any) -> bool:
     )
 
 
+def _key_text(k: Any) -> str:
+    if isinstance(k, str):
+        return one_line(k, 80)
+    if k is None or isinstance(k, (bool, float)) or (isinstance(k, int) and abs(k) < 1 << 64):
+        return str(k)
+    return f"<{type(k).__name__}>"
+
+
 def _find_weights(obj: Any, source: str) -> tuple[dict[str, TensorRecord], str, ModuleStub | None, list[str]]:
     """(records, container key, module stub or None, other top-level keys) for the unpickled top object."""
     if isinstance(obj, ModuleStub) and not _is_inert(obj):
@@ -77,7 +95,7 @@ def _find_weights(obj: Any, source: str) -> tuple[dict[str, TensorRecord], str, 
     if _is_tensor_dict(obj):
         return dict(dict.items(obj)), "", None, []
     if isinstance(obj, dict):
-        keys = [str(k) for k in dict.keys(obj)]
+        keys = [_key_text(k) for k in dict.keys(obj)]
         for ck in CONTAINER_KEYS:
             if ck not in obj:
                 continue
@@ -87,7 +105,7 @@ def _find_weights(obj: Any, source: str) -> tuple[dict[str, TensorRecord], str, 
                 return module_state_dict(inner, source), ck, inner, others
             if _is_tensor_dict(inner):
                 return dict(dict.items(inner)), ck, None, others
-        shown = ", ".join(keys[:12]) + (" …" if len(keys) > 12 else "")
+        shown = one_line(", ".join(k[:60] for k in keys[:12]) + (" …" if len(keys) > 12 else ""), 400)
         raise WeightsError(
             f"{source}: no weights found: the checkpoint is a dict with keys [{shown}] and none of "
             f"{', '.join(CONTAINER_KEYS)} holds a state dict or a module"
@@ -127,30 +145,68 @@ def _module_info(mod: ModuleStub | None) -> tuple[dict[str, Any], float | None]:
 
 
 def _materialize(records: dict[str, TensorRecord], refs: dict[str, StorageRef], raw: StorageBytes,
-                 source: str) -> dict[str, torch.Tensor]:
-    used = {(r.storage.root if hasattr(r.storage, "root") else r.storage).key for r in records.values()}
+                 budget: LoadBudget) -> dict[str, torch.Tensor]:
+    """Check every record and the total they would materialise (``budget``), then build the tensors."""
+    source = budget.source
+    used: dict[str, StorageRef] = {}
+    total, largest, largest_name = 0, -1, ""
+    for name, rec in records.items():
+        root = rec.storage.root if isinstance(rec.storage, StorageView) else rec.storage
+        used[root.key] = root
+        nbytes = check_record(rec, source, name)
+        total += nbytes
+        if nbytes > largest:
+            largest, largest_name = nbytes, name
+    storage_total = sum(storage_nbytes(r) for r in used.values())
+    if records:
+        rec = records[largest_name]
+        budget.check_tensors(total, storage_total,
+                             f"{one_line(largest_name, 60)} {list(rec.size)[:8]} {str(rec.dtype).replace('torch.', '')}"
+                             f" = {format_size(largest)}")
     bases = storage_tensors({k: v for k, v in refs.items() if k in used}, raw, source)
     return {name: materialize_tensor(rec, bases, source, name) for name, rec in records.items()}
 
 
-def inspect_checkpoint(path: str | os.PathLike[str]) -> CheckpointContents:
+def inspect_checkpoint(path: str | os.PathLike[str], *, limits: ImportLimits | None = None) -> CheckpointContents:
     """Read a torch checkpoint safely and describe it (see ``CheckpointContents``).
 
     Accepts the legacy (pre-1.6) and zip (≥ 1.6) formats, holding a plain state dict, a dict with one of
     ``CONTAINER_KEYS``, or a whole pickled module (whose state dict is reassembled as ``nn.Module.state_dict``
-    names it). Errors: WeightsError (missing, truncated, corrupt, unsupported file) naming the path;
-    UnsafePickleError when the pickle names a callable outside the allow-list (nothing was executed).
+    names it). ``limits`` bounds what the file may cost (default ``ImportLimits()``: 4 GiB of storages and of
+    tensors, 64 MiB pickles, compression ratio 100, 1 M opcodes / 30 s of unpickling). Errors, all one line naming
+    the path: WeightsError (missing, truncated, corrupt, unsupported or over-limit file); UnsafePickleError when the
+    pickle names a callable outside the allow-list or tries to alter one (nothing was executed).
     """
     p = Path(path)
     source = str(p)
-    if not p.is_file():
-        raise WeightsError(f"checkpoint not found: {source}" + (" (a directory)" if p.is_dir() else ""))
-    with open(p, "rb") as fh:
-        head = fh.read(512)
+    try:
+        return _inspect(p, source, LoadBudget(limits, source))
+    except WeightsError as e:
+        raise type(e)(one_line(e, 1000)) from None
+    except MemoryError:
+        raise WeightsError(f"{source}: out of memory while reading the checkpoint; refused") from None
+    except RecursionError:
+        raise WeightsError(f"{source}: malformed checkpoint (nested too deeply)") from None
+    except (RuntimeError, ValueError, TypeError, OverflowError, IndexError, KeyError, AttributeError,
+            NotImplementedError, UnicodeError, struct.error, zlib.error) as e:  # defensive: one line, never a trace
+        raise WeightsError(
+            f"{source}: corrupt or unsupported checkpoint ({type(e).__name__}: {one_line(e, 200)})"
+        ) from None
+
+
+def _inspect(p: Path, source: str, budget: LoadBudget) -> CheckpointContents:
+    try:
+        if not p.is_file():
+            raise WeightsError(f"checkpoint not found: {source}" + (" (a directory)" if p.is_dir() else ""))
+        size = p.stat().st_size
+        with open(p, "rb") as fh:
+            head = fh.read(512)
+    except OSError as e:
+        raise WeightsError(f"cannot read {source}: {one_line(e.strerror or e, 200)}") from None
     if head[:4] == _ZIP_MAGIC:
         from maqp.weights.zipformat import read_zip
 
-        z = read_zip(p, source)
+        z = read_zip(p, source, budget)
         obj, refs, raw, fmt, trailing = z.obj, z.storages, z.raw, "zip", 0
     elif len(head) >= 262 and head[257:262] == b"ustar":
         raise WeightsError(f"{source}: a tar checkpoint (torch < 0.4); re-save it with a newer torch first")
@@ -159,14 +215,25 @@ def inspect_checkpoint(path: str | os.PathLike[str]) -> CheckpointContents:
     else:
         from maqp.weights.legacy import read_legacy
 
-        lg = read_legacy(p.read_bytes(), source)
+        lim = budget.limits
+        if size > lim.max_bytes + lim.max_pickle_bytes:
+            raise WeightsError(
+                f"{source}: a {format_size(size)} legacy checkpoint is more than its storages and pickles may hold "
+                f"(ImportLimits.max_bytes {format_size(lim.max_bytes)} + max_pickle_bytes "
+                f"{format_size(lim.max_pickle_bytes)}); refused"
+            )
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise WeightsError(f"cannot read {source}: {one_line(e.strerror or e, 200)}") from None
+        lg = read_legacy(data, source, budget)
         obj, refs, raw, fmt, trailing = lg.obj, lg.storages, lg.raw, "legacy", lg.trailing_bytes
     records, container, module, extra = _find_weights(obj, source)
     attrs, p_drop = _module_info(module)
     return CheckpointContents(
         path=p,
         format=fmt,
-        state_dict=_materialize(records, refs, raw, source),
+        state_dict=_materialize(records, refs, raw, budget),
         container=container,
         module_class=stub_class_name(module) if module is not None else None,
         module_attributes=attrs,
@@ -176,9 +243,9 @@ def inspect_checkpoint(path: str | os.PathLike[str]) -> CheckpointContents:
     )
 
 
-def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
+def read_checkpoint(path: str | os.PathLike[str], *, limits: ImportLimits | None = None) -> dict[str, torch.Tensor]:
     """The state dict (key → contiguous CPU tensor) of a torch checkpoint, read without executing any code.
 
-    See ``inspect_checkpoint`` for the accepted layouts and the errors.
+    See ``inspect_checkpoint`` for the accepted layouts, ``limits`` and the errors.
     """
-    return inspect_checkpoint(path).state_dict
+    return inspect_checkpoint(path, limits=limits).state_dict

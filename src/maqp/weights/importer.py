@@ -12,7 +12,17 @@ import torch
 
 from maqp.errors import ConfigError, WeightsError
 from maqp.weights.checkpoint import inspect_checkpoint
-from maqp.weights.io import SIDECAR_FORMAT, infer_architecture, infer_channels, save_weights, sha256_file, strip_prefix
+from maqp.weights.io import (
+    SIDECAR_FORMAT,
+    SIDECAR_RULES,
+    check_output,
+    infer_architecture,
+    infer_channels,
+    save_weights,
+    sha256_file,
+    strip_prefix,
+)
+from maqp.weights.limits import DEFAULT_LIMITS, ImportLimits, format_size, one_line
 
 __all__ = ["import_checkpoint"]
 
@@ -39,6 +49,28 @@ def _load_non_strict(model: torch.nn.Module, sd: dict[str, torch.Tensor], source
     return report
 
 
+def _check_network_size(name: str, in_ch: Any, cs: Any, dropout: bool, prob: float, source: str,
+                         limits: ImportLimits) -> None:
+    """Refuse channel counts out of range, or a network that would need more than ``limits.max_bytes``, before
+    building it: the counts come from the weight shapes, and a zero-size tensor of shape (10**6, 1, 0, 0) costs
+    nothing to read but would make ``create_model`` allocate terabytes."""
+    from maqp.models import create_model
+
+    for key, v in (("in_channels", in_ch), ("channel_size", cs)):
+        ok, what = SIDECAR_RULES[key]
+        if not ok(v):
+            raise WeightsError(f"{source}: {key} {one_line(repr(v), 40)} (given, or read off the weight shapes) must "
+                               f"be {what}; refused")
+    with torch.device("meta"):  # shapes only: no memory
+        probe = create_model(name, in_channels=int(in_ch), channel_size=int(cs), dropout=bool(dropout),
+                             prob=float(prob))
+    need = sum(t.numel() * t.element_size() for t in probe.state_dict().values())
+    if need > limits.max_bytes:
+        raise WeightsError(f"{source}: the {name} network it describes (in_channels={in_ch}, channel_size={cs}) "
+                           f"needs {format_size(need)}; refused (limit ImportLimits.max_bytes="
+                           f"{format_size(limits.max_bytes)})")
+
+
 def import_checkpoint(
     src: str | os.PathLike[str],
     arch: str | None,
@@ -50,6 +82,8 @@ def import_checkpoint(
     dropout: bool | None = None,
     prob: float | None = None,
     command: str | None = None,
+    overwrite: bool = False,
+    limits: ImportLimits | None = None,
 ) -> Path:
     """Convert the torch checkpoint ``src`` for network ``arch`` into ``out`` (``.safetensors``) + sidecar.
 
@@ -61,16 +95,24 @@ def import_checkpoint(
     allows missing / unexpected keys (listed in the sidecar, with a warning) but never a shape mismatch.
     The model's state dict is written with ``save_weights``; the sidecar records arch, channels, input size,
     preprocessing, width_scale_train and the provenance (source path and SHA-256, creation time, ``command``).
+    ``limits`` bounds what reading ``src`` may cost (``maqp.weights.limits.ImportLimits``; default 4 GiB in all).
+    An existing ``out`` (or its sidecar) is refused with ConfigError unless ``overwrite``; the pair is written
+    atomically (``save_weights``), so a failed or killed import leaves neither a partial file nor temporary debris.
     Returns the output path.
     """
     from maqp.models import create_model, get_model_class, get_model_config, load_state_dict_checked
 
     src_p, out_p = Path(src), Path(out)
     if out_p.suffix != ".safetensors":
-        raise ConfigError(f"import: --out {out_p} must end in .safetensors")
-    if out_p.resolve() == src_p.resolve():
-        raise ConfigError(f"import: --out {out_p} would overwrite the source checkpoint")
-    ck = inspect_checkpoint(src_p)
+        raise ConfigError(f"import: --out {one_line(out_p)} must end in .safetensors")
+    try:
+        same = out_p.resolve() == src_p.resolve()
+    except (OSError, RuntimeError) as e:
+        raise ConfigError(f"import: --out {one_line(out_p)} is not a usable path ({one_line(e, 120)})") from None
+    if same:
+        raise ConfigError(f"import: --out {one_line(out_p)} would overwrite the source checkpoint")
+    check_output(out_p, overwrite=overwrite, what="import")  # before reading: fail fast, write nothing
+    ck = inspect_checkpoint(src_p, limits=limits)
     sd = strip_prefix(ck.state_dict)
     name = arch
     if name is None or name == "auto":
@@ -84,6 +126,7 @@ def import_checkpoint(
                                                                               True)
     if prob is None:
         prob = float(ck.dropout_p) if (dropout and ck.dropout_p is not None) else 0.0
+    _check_network_size(name, in_ch, cs, bool(dropout), float(prob), str(src_p), limits or DEFAULT_LIMITS)
     model = create_model(name, in_channels=int(in_ch), channel_size=int(cs), dropout=bool(dropout), prob=float(prob))
     report: dict[str, list[str]] = {}
     if strict:
@@ -116,5 +159,5 @@ def import_checkpoint(
         "prob": float(prob),
         "provenance": provenance,
     }
-    save_weights(out_p, model.state_dict(), meta)
+    save_weights(out_p, model.state_dict(), meta, overwrite=overwrite)
     return out_p
