@@ -630,7 +630,7 @@ CASES: list[Case] = [
     Case("cost-hash-bomb-frozenset", "cost", _hash_bomb("frozenset"), W, "too costly to hash"),
     Case("cost-hash-bomb-OrderedDict", "cost", _hash_bomb("odict"), W, "an OrderedDict key is a nested tuple"),
     Case("cost-300k-deep-key", "cost", _deep_key, W, "too costly to hash"),
-    Case("cost-module-dag-2**60", "cost", _module_dag, W, "more than 200,000 sub-module paths"),
+    Case("cost-module-dag-2**60", "cost", _module_dag, W, "more than 50,000 sub-module paths"),
     Case("cost-repr-bomb-location", "cost", _repr_bomb, W, "malformed storage location [[[[...], [...]"),
     Case("cost-newline-in-global", "cost", _newline_global, U, "calls os\\nTraceback (most recent call last):"),
     Case("cost-1MiB-global-name", "cost", _giant_name, U, "calls osxxxx"),

@@ -283,7 +283,7 @@ _INT64 = 1 << 63
 #: how many tuple elements hashing one dict / set key may visit (shared nested tuples hash exponentially)
 _MAX_KEY_COST = 100_000
 #: how many sub-module paths the walk of a pickled module may visit (shared children multiply them)
-_MAX_MODULE_VISITS = 200_000
+_MAX_MODULE_VISITS = 50_000
 
 
 def element_size(dtype: torch.dtype) -> int:
