@@ -7,7 +7,7 @@ image. Run it once per environment and merge into one file with ``--update``::
 
     python benchmarks/bench_segmentation.py --data ../shared/data/hands --backends classical none mask \\
         --update results/segmentation/results.json
-    /work/venv-mediapipe/bin/python benchmarks/bench_segmentation.py --data ../shared/data/hands \\
+    .venv-mediapipe/bin/python benchmarks/bench_segmentation.py --data ../shared/data/hands \\
         --backends mediapipe --update results/segmentation/results.json
     python benchmarks/bench_segmentation.py --no-hand-rgbd ../shared/data/realsense \\
         --update results/segmentation/results.json       # depth gate on hand-free RGB-D frames
@@ -189,10 +189,20 @@ def make_demo_onnx(path: Path) -> None:
     onnx.save(model, str(path))
 
 
+def _portable_path(path: str) -> str:
+    """``path`` relative to the working directory when it lies under it, else its last two parts (``bin/python``):
+    the recorded environment names no absolute machine path."""
+    p = Path(path)
+    try:
+        return str(p.relative_to(Path.cwd()))
+    except ValueError:
+        return str(Path(*p.parts[-2:]))
+
+
 def environment() -> dict[str, Any]:
     env = {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
            "processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-           "executable": sys.executable, "loadavg_1min_at_end": os.getloadavg()[0]}
+           "executable": _portable_path(sys.executable), "loadavg_1min_at_end": os.getloadavg()[0]}
     for mod in ("scipy", "skimage", "mediapipe", "onnxruntime"):
         try:
             env[mod] = __import__(mod).__version__

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -30,7 +31,8 @@ from maqp.patch import AQPLossConfig, aqp_loss, load_patch, minmax_normalise, pa
 from maqp.patch.evaluate import _quality, stack_inputs
 from maqp.patch.paste import placement_for_scale
 
-W = "/work/shared/weights"
+SHARED = Path(os.environ.get("MAQP_SHARED", "../shared"))  # the read-only reference folder
+W = str(SHARED / "weights")
 NETS = {
     "grconvnet": (f"{W}/grconvnet3_cornell_rgbd_ch16.safetensors", "runs/hdpos/gr_rgbd_hdpos"),
     "ggcnn2tc": (f"{W}/ggcnn2tc_cornell_rgbd.safetensors", "runs/reproduce/cpu/patches/cornell/ggcnn2__hdpos"),
@@ -175,7 +177,7 @@ def main() -> None:
     for name, (wpath, pdir) in NETS.items():
         t0 = time.perf_counter()
         model, ident = load_network(name, Path(wpath), None, False)
-        te = load_split("cornell", Path("/work/shared/data/cornell"), "test", ident["input_size"],
+        te = load_split("cornell", SHARED / "data" / "cornell", "test", ident["input_size"],
                         ident["in_channels"])
         x = stack_inputs(te, "test split")
         patch = load_patch(pdir)

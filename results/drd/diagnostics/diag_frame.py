@@ -14,7 +14,7 @@ from maqp.sim.world import DRDWorld, SimConfig, SimRobot, LABEL_OBJECT0, LABEL_H
 from maqp.weights import load_model
 from maqp.patch import load_patch
 scene, trial, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-weights = sys.argv[4] if len(sys.argv) > 4 else "/work/shared/weights/grconvnet3_cornell_rgbd_ch16.safetensors"
+weights = sys.argv[4] if len(sys.argv) > 4 else os.path.join(os.environ.get("MAQP_SHARED", "../shared"), "weights", "grconvnet3_cornell_rgbd_ch16.safetensors")
 model = load_model(weights).eval()
 cfg = DRDConfig(scenes=(scene,), trials=1)
 seed = trial_seed(cfg.seed, scene, trial)

@@ -15,7 +15,7 @@ from maqp.weights import load_model
 from maqp.patch import load_patch
 
 scene, trial, drive = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-weights = sys.argv[4] if len(sys.argv) > 4 else "/work/shared/weights/grconvnet3_cornell_rgbd_ch16.safetensors"
+weights = sys.argv[4] if len(sys.argv) > 4 else os.path.join(os.environ.get("MAQP_SHARED", "../shared"), "weights", "grconvnet3_cornell_rgbd_ch16.safetensors")
 patchdir = sys.argv[5] if len(sys.argv) > 5 else "runs/hdpos/gr_rgbd_hdpos"
 crop = os.environ.get("CROP", "center")
 tmax = float(os.environ.get("TMAX", "12"))

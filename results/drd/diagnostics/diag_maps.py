@@ -1,6 +1,6 @@
 """Diagnostic: raw quality (network 'pos', before zeroing) of a saved DRD frame with no patch / the patch / GLMBS:
 mean and max on the hand, in rings around the hand (in crop px), on each object."""
-import sys, numpy as np, torch
+import os, sys, numpy as np, torch
 from scipy import ndimage
 torch.set_num_threads(1)
 from maqp.safety.pipeline import SafeGraspConfig, SafeGraspPipeline, SafeGraspResult, crop_geometry
@@ -8,7 +8,7 @@ from maqp.sim.world import LABEL_OBJECT0, LABEL_HAND
 from maqp.weights import load_model
 from maqp.patch import load_patch
 npz, key = sys.argv[1], sys.argv[2]
-weights = sys.argv[3] if len(sys.argv) > 3 else "/work/shared/weights/grconvnet3_cornell_rgbd_ch16.safetensors"
+weights = sys.argv[3] if len(sys.argv) > 3 else os.path.join(os.environ.get("MAQP_SHARED", "../shared"), "weights", "grconvnet3_cornell_rgbd_ch16.safetensors")
 patchdir = sys.argv[4] if len(sys.argv) > 4 else "runs/hdpos/gr_rgbd_hdpos"
 crop = sys.argv[5] if len(sys.argv) > 5 else "center"
 z = np.load(npz); rgb, depth, labels = z[f"{key}_rgb"], z[f"{key}_depth"], z[f"{key}_labels"]

@@ -24,7 +24,7 @@ def hand_and_nearby(self, rgb, depth=None):
 W.SimRobot.__orig_hand_mask = W.SimRobot.hand_mask
 W.SimRobot.hand_mask = hand_and_nearby
 scene, trial = sys.argv[1], int(sys.argv[2])
-weights = sys.argv[3] if len(sys.argv) > 3 else "/work/shared/weights/grconvnet3_cornell_rgbd_ch16.safetensors"
+weights = sys.argv[3] if len(sys.argv) > 3 else os.path.join(os.environ.get("MAQP_SHARED", "../shared"), "weights", "grconvnet3_cornell_rgbd_ch16.safetensors")
 model = load_model(weights).eval()
 import dataclasses
 base = DRDConfig(scenes=(scene,), trials=1, protections=("zero",))
@@ -32,6 +32,6 @@ ctl = {k[4:].lower(): float(v) for k, v in os.environ.items() if k.startswith("C
 hnd = {k[5:].lower(): float(v) for k, v in os.environ.items() if k.startswith("HAND_")}
 cfg = dataclasses.replace(base, controller=dataclasses.replace(base.controller, **ctl), hand=dataclasses.replace(base.hand, **hnd))
 print("controller", ctl, "hand", hnd)
-tr = run_trial(model, None, "zero", scene, trial, cfg, strip_path=Path(f"/tmp/drdv/oracleobj_{scene}_{trial}_{os.environ.get('TAG', '')}.png"))
+tr = run_trial(model, None, "zero", scene, trial, cfg, strip_path=Path(f"runs/drdv/oracleobj_{scene}_{trial}_{os.environ.get('TAG', '')}.png"))
 d = tr.to_json(frames=False)
 print(json.dumps({k: d[k] for k in ("success", "failure_reason", "stages", "min_hand_gripper_m", "target", "lifted", "run_reason", "decided_at_s", "target_switches", "frames", "frame_s", "sim_time_s", "wall_s")}))

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Session-2 queue (one job at a time, 1 thread): diagnostics, GR-ConvNet depth-only patch, then the cpu reproduce record.
 set -u
-cd /work/main
+cd "$(dirname "$0")/../../.."  # the repository root
 export OMP_NUM_THREADS=1
-W=/work/shared/weights/grconvnet3_cornell_rgbd_ch16.safetensors
-D=/work/shared/data/cornell
+W=../shared/weights/grconvnet3_cornell_rgbd_ch16.safetensors
+D=../shared/data/cornell
 /usr/bin/time -f "%e s wall %U s user" .venv/bin/python results/hdpos/diagnose.py --out results/hdpos/diagnostics.json \
   --ub-steps 120 --ub-scales 0.3,0.6,0.9 > runs/hdpos/diagnose.out 2>&1
 /usr/bin/time -f "%e s wall %U s user" .venv/bin/maqp patch train --arch grconvnet --weights $W --dataset cornell --root $D \

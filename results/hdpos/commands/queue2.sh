@@ -4,11 +4,11 @@
 # Same 150-step schedule as explore1.sh so it compares with gg_drange11. (A 400-step version and resuming gg_long_d11
 # to 800 steps were planned but dropped for lack of CPU time.)
 set -u
-cd /work/main
+cd "$(dirname "$0")/../../.."  # the repository root
 export OMP_NUM_THREADS=1
 # (started after queue1 had finished)
-W=/work/shared/weights/ggcnn2tc_cornell_rgbd.safetensors
-D=/work/shared/data/cornell
+W=../shared/weights/ggcnn2tc_cornell_rgbd.safetensors
+D=../shared/data/cornell
 name=gg_d11_a1
 /usr/bin/time -f "%e s wall %U s user" .venv/bin/maqp patch train --arch ggcnn2tc --weights $W --dataset cornell --root $D \
   --out runs/hdpos/$name --epochs 3 --steps-per-epoch 50 --depth-range=-1,1 --alpha-var 1.0 --threads 1 \
