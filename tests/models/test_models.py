@@ -50,7 +50,7 @@ SHAPES = {
         "features.18.weight": (16, 16, 3, 3),
         "cos_output.weight": (1, 16, 1, 1),
     },
-    "ggcnn2tc": {  # /work/shared/weights/ggcnn2tc_cornell_rgbd.arch.json
+    "ggcnn2tc": {  # ../shared/weights/ggcnn2tc_cornell_rgbd.arch.json
         "features.0.weight": (16, 4, 11, 11),
         "features.12.weight": (32, 32, 5, 5),
         "features.14.weight": (32, 16, 3, 3),

@@ -1,6 +1,6 @@
 """The ``mediapipe`` backend (optional extra). Skipped where mediapipe is not importable — always in the main
 environment, whose numpy 2 is incompatible with mediapipe 0.10.21. Run it in an environment with
-``pip install 'maqp[mediapipe]'``, e.g. ``/work/venv-mediapipe/bin/python -m pytest tests/safety``."""
+``pip install 'maqp[mediapipe]'``, e.g. ``.venv-mediapipe/bin/python -m pytest tests/safety``."""
 
 from __future__ import annotations
 

@@ -126,7 +126,7 @@ def test_common_checkpoint_extras_are_inert(tmp_path: Path, legacy: bool) -> Non
         "hist": np.arange(4),
         "args": argparse.Namespace(lr=0.001, network="grconvnet"),
         "tags": {"a", "b"},
-        "out": Path("/tmp/x"),
+        "out": Path("runs/x"),
         "dev": torch.device("cpu"),
         "shape": torch.Size([2, 3]),
         "dtype": torch.float16,
