@@ -322,3 +322,25 @@ def test_the_hand_photo_split_keeps_evaluation_photos_apart(tmp_path: Path) -> N
     assert meta["overlap_with_patch_training"]["rgbd"] == list(sp.train)
     with pytest.raises(ConfigError, match="hands_split"):
         SafetyEvalConfig(**base, hands_split="test")
+
+
+def test_cli_safety_eval_deployment_options_reach_the_pipelines(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from maqp.cli.main import build_app
+    from maqp.patch import save_patch
+    from maqp.weights import save_weights
+
+    model = _tiny_model()
+    wpath = tmp_path / "tiny.safetensors"
+    save_weights(wpath, model.state_dict(), {"arch": "grconvnet", "in_channels": 4, "channel_size": 4})
+    save_patch(tmp_path / "patch" / "patch.safetensors", _patches()["rgbd"])
+    r = CliRunner().invoke(build_app(), [
+        "safety-eval", "--weights", str(wpath), "--patch", str(tmp_path / "patch"), "--dataset", "synthetic",
+        "--num", "1", "--input-size", str(S), "--rows", "zero,maqp_glmbs", "--threshold", "0", "--no-hand-free",
+        "--dilate", "3", "--no-pre-zero", "--reveal-dilate", "2", "--glmbs-iterations", "2", "--examples", "0",
+        "--out", str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((tmp_path / "out" / "results.json").read_text())["config"]
+    assert (cfg["dilate_px"], cfg["pre_zero"], cfg["post_zero"], cfg["reveal_dilate_px"]) == (3, False, True, 2)
+    assert cfg["glmbs"]["iterations"] == 2

@@ -617,3 +617,22 @@ def test_huge_frame_costs_only_its_crop():
     dt = time.perf_counter() - t
     assert r.status == "ok" and not r.suppress_mask[r.grasp.row, r.grasp.col]
     assert dt < 30.0  # measured ~1 s here; a generous bound that still catches an O(H·W) blow-up per candidate
+
+
+def test_deployment_options_pre_zero_and_reveal_dilation():
+    # pre_zero off: the Gaussian sees the hand's own quality, so the smoothed map next to the hand is higher
+    r_on = make("zero", seg_of(HAND_ON_A))(*frame(), INTR)
+    r_off = make("zero", seg_of(HAND_ON_A), pre_zero=False)(*frame(), INTR)
+    ring = np.zeros((S, S), bool)
+    ring[4:17, 14:27] = True
+    ring &= ~r_on.suppress_mask_crop
+    assert r_off.q_protected[ring].max() > r_on.q_protected[ring].max()
+    assert np.all(r_off.q_protected[r_off.suppress_mask_crop] == 0)  # post_zero still on
+    # reveal_dilate_px: the patch covers the hand dilated by k px
+    net = FakeNet()
+    make("patch", seg_of(HAND_ELSEWHERE), model=net, reveal_dilate_px=2)(*frame(), INTR)
+    clean, patched = net.inputs[0][0], net.inputs[1][0]
+    changed = (patched != clean).any(0)
+    assert int(changed.sum()) == (6 + 4) * (10 + 4)
+    with pytest.raises(ConfigError, match="reveal_dilate_px"):
+        SafeGraspConfig(reveal_dilate_px=-1)

@@ -70,6 +70,14 @@ def register(app: typer.Typer) -> None:
         input_size: Optional[int] = typer.Option(None, "--input-size", min=1, help="Network input S (default: the "
                                                                                    "model's)."),
         threshold: float = typer.Option(0.1, "--threshold", help="Grasp quality threshold (robot: 0.1)."),
+        dilate: int = typer.Option(1, "--dilate", min=0, help="Hand-mask dilation (px) of the zeroing (every row)."),
+        pre_zero: bool = typer.Option(True, "--pre-zero/--no-pre-zero",
+                                      help="Zero the raw quality on the dilated hand before the Gaussian."),
+        post_zero: bool = typer.Option(True, "--post-zero/--no-post-zero",
+                                       help="Zero the smoothed quality on the dilated hand."),
+        reveal_dilate: int = typer.Option(0, "--reveal-dilate", min=0,
+                                          help="Paste the patch on the hand mask dilated by this many px."),
+        glmbs_iterations: int = typer.Option(1, "--glmbs-iterations", min=0, help="GLMBS iterations N_i (paper 1)."),
         depth_range: str = typer.Option("0.1,3.0", "--depth-range", help="Accepted grasp depth 'LO,HI' (m)."),
         width_decode: str = typer.Option("reference", "--width-decode", help="reference (×150) | consistent."),
         hand_free: bool = typer.Option(True, "--hand-free/--no-hand-free",
@@ -92,6 +100,7 @@ def register(app: typer.Typer) -> None:
 
             import torch
 
+            from maqp.adapt import GLMBSConfig
             from maqp.experiments.safety_eval import SafetyEvalConfig, render_example, run_safety_eval
             from maqp.patch import check_patch_for_network, load_patch
             from maqp.weights import load_model
@@ -129,7 +138,9 @@ def register(app: typer.Typer) -> None:
                 radius_m=radius_m, crop=crop, segmenter=segmenter, hand_free=hand_free,
                 examples=examples if out is not None else 0, depth_range_m=_pair(depth_range, "--depth-range"),
                 grasp_threshold=threshold, width_decode=width_decode, input_size=input_size, device=device,
-                vicinity=vicinity, vicinity_radii_m=_radii(vicinity_radii), vicinity_geometry=vicinity_geometry,
+                dilate_px=dilate, pre_zero=pre_zero, post_zero=post_zero, reveal_dilate_px=reveal_dilate,
+                glmbs=GLMBSConfig(iterations=glmbs_iterations), vicinity=vicinity,
+                vicinity_radii_m=_radii(vicinity_radii), vicinity_geometry=vicinity_geometry,
                 vicinity_px_per_m=vicinity_px_per_m, hands_split=hands_split, hands_split_seed=hands_split_seed,
                 hands_train_fraction=hands_train_fraction)
 

@@ -210,7 +210,9 @@ class SafetyEvalConfig:
     crop: ``'dataset'`` (the S×S GT-centred window) or ``'frame'`` (pipeline centre crop of the full frame);
     segmenter: ``'mask'`` (ground truth) or a :func:`maqp.safety.segmentation.create_segmenter` name, with
     ``segmenter_options``; hand_free: also run the hand-free O-ACC; examples: frames kept for figures;
-    depth_range_m, grasp_threshold, min_distance, dilate_px, width_decode, input_size: pipeline settings;
+    depth_range_m, grasp_threshold, min_distance, dilate_px, pre_zero, post_zero, reveal_dilate_px, width_decode,
+    input_size: pipeline settings (:class:`maqp.safety.pipeline.SafeGraspConfig`; the zeroing settings apply to
+    every protected row alike);
     glmbs: the base GLMBS settings the rows override; composite: hand compositing settings; device: torch device.
     """
 
@@ -232,6 +234,9 @@ class SafetyEvalConfig:
     grasp_threshold: float = 0.1
     min_distance: int = 1
     dilate_px: int = 1
+    pre_zero: bool = True
+    post_zero: bool = True
+    reveal_dilate_px: int = 0
     width_decode: str = "reference"
     input_size: int | None = None
     glmbs: GLMBSConfig = field(default_factory=GLMBSConfig)
@@ -629,6 +634,8 @@ def _pipelines(model: Any, patches: dict[str, Any], config: SafetyEvalConfig, ro
         spec = ROW_SPECS[name]
         g = dataclasses.replace(config.glmbs, **dict(spec.glmbs))
         cfg = SafeGraspConfig(protection=spec.protection, glmbs=g, dilate_px=config.dilate_px, crop="center",
+                              pre_zero=config.pre_zero, post_zero=config.post_zero,
+                              reveal_dilate_px=config.reveal_dilate_px,
                               input_size=config.input_size, depth_range_m=tuple(config.depth_range_m),
                               grasp_threshold=config.grasp_threshold, min_distance=config.min_distance,
                               width_decode=config.width_decode, raise_errors=False)

@@ -148,7 +148,12 @@ class SafeGraspConfig:
             the patch pastes.
         dilate_px: square dilation radius (px of the network input) of the hand mask used for zeroing; 1 = the
             reference's 3×3 max-pool (without its border bug). 0 = no dilation.
-        post_zero: also zero the *smoothed* quality on the dilated hand (no grasp centre on the hand, ever).
+        pre_zero: zero the raw quality on the dilated hand *before* the Gaussian (the reference; the zeros then pull
+            the smoothed quality down ~2σ px around the hand). Off = the Gaussian sees the hand's own quality.
+        post_zero: also zero the *smoothed* quality on the dilated hand. With both off nothing is zeroed and only the
+            final frame-resolution hand check keeps grasps off the hand (an ablation, not a deployment setting).
+        reveal_dilate_px: paste the patch (and adapt it with GLMBS) through the hand mask dilated by this many
+            network pixels (0 = the hand mask itself, the paper's).
         crop: ``'center'`` (reference centre S×S crop) or ``'resize'`` (central square resized to S).
         input_size: S; None = the model's ``config.input_size``.
         depth_range_m: a grasp is accepted only if ``lo < z < hi`` (metres; reference 0.1 < z < 0.80).
@@ -186,7 +191,9 @@ class SafeGraspConfig:
     protection: str = "maqp"
     glmbs: GLMBSConfig = field(default_factory=GLMBSConfig)
     dilate_px: int = 1
+    pre_zero: bool = True
     post_zero: bool = True
+    reveal_dilate_px: int = 0
     crop: str = "center"
     input_size: int | None = None
     depth_range_m: tuple[float, float] = (0.1, 0.8)
@@ -220,6 +227,10 @@ class SafeGraspConfig:
         if isinstance(self.dilate_px, bool) or int(self.dilate_px) != self.dilate_px or self.dilate_px < 0:
             raise ConfigError(f"SafeGraspConfig.dilate_px must be an integer >= 0, got {self.dilate_px!r}")
         self.dilate_px = int(self.dilate_px)
+        rd = self.reveal_dilate_px
+        if isinstance(rd, bool) or int(rd) != rd or rd < 0:
+            raise ConfigError(f"SafeGraspConfig.reveal_dilate_px must be an integer >= 0, got {rd!r}")
+        self.reveal_dilate_px = int(rd)
         if self.input_size is not None and (int(self.input_size) != self.input_size or self.input_size < 1):
             raise ConfigError(f"SafeGraspConfig.input_size must be a positive integer or None, got {self.input_size!r}")
         try:
@@ -764,14 +775,15 @@ class SafeGraspPipeline:
         prot = clean
         if protect:
             t = time.perf_counter()
-            x_p = self._insert(x, m_crop)
+            m_rev = _dilate(m_crop, cfg.reveal_dilate_px)
+            x_p = self._insert(x, m_rev)
             self._sync()
             T["patch"] = time.perf_counter() - t
             if cfg.protection == "maqp":
                 assert self.glmbs is not None
                 t = time.perf_counter()
                 with self._autocast():
-                    g = self.glmbs(x_p, m_crop, None, depth_ref=dref)
+                    g = self.glmbs(x_p, m_rev, None, depth_ref=dref)
                 self._sync()
                 T["adapt"] = time.perf_counter() - t
                 x_p = g.x_adv
@@ -790,7 +802,7 @@ class SafeGraspPipeline:
         # -------------------------------------------------------------- zeroing + post-processing
         t = time.perf_counter()
         zero = cfg.protection != "none" and near_crop
-        pos_p = prot[0].masked_fill(m_sup, 0.0) if zero else prot[0]
+        pos_p = prot[0].masked_fill(m_sup, 0.0) if (zero and cfg.pre_zero) else prot[0]
         heads = [pos_p, prot[1], prot[2], prot[3]]
         if clean is not None:  # one batched post-processing call: [clean, protected]
             heads = [torch.cat([c, p]) for c, p in zip(clean, heads)]
