@@ -125,25 +125,6 @@ def prepare_output_dir(out: Path, option: str, overwrite: bool, is_ours: Callabl
     return removed
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a hidden temporary file in the same folder (fsync, rename); a failed or
-    interrupted write removes the temporary file and leaves any previous ``path`` as it was."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
-
-
 def print_json(obj: Any) -> None:
     """Print one JSON object on stdout (numpy scalars and arrays are converted)."""
     import numpy as np

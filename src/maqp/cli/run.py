@@ -29,7 +29,7 @@ from typing import Any, Optional
 
 import typer
 
-from maqp.cli._common import (MaqpError, atomic_write_text, check_output_dir, fail, fail_os, prepare_output_dir,
+from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, prepare_output_dir,
                               print_json, with_one_line_warnings)
 
 logger = logging.getLogger(__name__)
@@ -436,6 +436,8 @@ def register(app: typer.Typer) -> None:
             summary["settings"] = {"weights": str(weights), "arch": model.config.name, "patch": None if pp is None
                                    else str(patch), "source": source, "segmenter": segmenter,
                                    "device": device, "config": cfg.to_dict()}
+            from maqp.train.state import atomic_write_text
+
             atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1, default=_json_default) + "\n")
         except MaqpError as e:
             fail(str(e))
