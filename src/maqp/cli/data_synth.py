@@ -12,7 +12,6 @@ the scenes in order.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import typer
@@ -99,9 +98,10 @@ def write_synthetic(out: Path, num: int, seed: int, clutter: bool, hands: str, h
            "num": num, "seed": seed, "clutter": clutter,
            "hands": hands, "hand_probability": hand_probability, "noise": noise, "depth_fill": depth_fill,
            "config": dataclasses.asdict(cfg), "intrinsics": intr.to_dict(), "scenes": scenes}
-    tmp = out / "scenes.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
-    os.replace(tmp, out / "scenes.json")
+    from maqp.train.state import atomic_write_text
+
+    atomic_write_text(out / "scenes.json",
+                      json.dumps(doc, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
     return {"out": str(out), "num": num, "seed": seed, "rects": n_rects, "hands": n_hands}
 
 

@@ -105,9 +105,9 @@ def crop_scene_folder(src: str | os.PathLike[str], dst: str | os.PathLike[str], 
             progress(k + 1, len(files))
     doc = {"format": "maqp-zoo-crop/1", "source": str(src.resolve()), "size": size, "num": len(files),
            "windows": windows}
-    tmp = dst / "crop.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, done)
+    from maqp.train.state import atomic_write_text
+
+    atomic_write_text(done, json.dumps(doc, indent=1))
     return doc
 
 
