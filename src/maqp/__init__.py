@@ -4,4 +4,4 @@ Pipeline (one sub-package per stage):
     data -> models -> patch (HDPOS) -> adapt (GLMBS) -> safety (pipeline) -> experiments -> cli
 """
 
-__version__ = "0.4.0"
+__version__ = "0.5.0"
