@@ -712,14 +712,19 @@ def run_case(case: Case, folder: Path) -> dict[str, Any]:
 def main(argv: list[str]) -> int:
     out = Path(argv[0])
     names = argv[1:] or CASE_NAMES
+    start_kib = _peak_kib()  # the peak since exec (imports included), before the first per-case reset
     results = []
     for name in names:
         results.append(run_case(BY_NAME[name], out / name))
         gc.collect()
     import resource
 
-    summary = {"cases": results, "ru_maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-               "per_case_peak": all(r["peak_rss_mib"] is not None for r in results)}
+    per_case = all(r["peak_rss_mib"] is not None for r in results)
+    # each reset sets VmHWM to the RSS of that moment, so the start peak and the per-case peaks cover the whole run
+    peak = max([(start_kib or 0) / 1024] + [r["peak_rss_mib"] for r in results]) if per_case and start_kib else None
+    summary = {"cases": results, "worker_peak_mib": peak, "per_case_peak": per_case,
+               # ru_maxrss on Linux includes the parent's high-water mark copied at exec: a diagnostic only
+               "ru_maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     (out / "results.json").write_text(json.dumps(summary, indent=1))
     return 0
 

@@ -2,8 +2,9 @@
 quickly and in bounded memory; the controls still load; a few go through ``maqp weights import|info``.
 
 The reads run in one subprocess (``python -m tests.weights.hostile_corpus``) so that the peak RSS measured is
-the reader's: per case from ``VmHWM`` (reset before each case, Linux), and for the whole worker from
-``os.wait4``'s rusage. Bounds: < 5 s and < 1 GiB per case (the torch import alone is ~0.3 GiB of it).
+the reader's: per case from ``VmHWM`` (reset before each case, Linux), and for the whole worker from its VmHWM since
+exec plus the per-case peaks (``ru_maxrss`` is not used on Linux: exec copies the parent's high-water mark into it,
+so late in a large pytest run every child would "peak" at the pytest process's size). Bounds: < 5 s and < 1 GiB per case (the torch import alone is ~0.3 GiB of it).
 """
 
 from __future__ import annotations
@@ -32,14 +33,39 @@ def _maxrss_mib(ru: Any) -> float:
     return ru.ru_maxrss / (1 << 20) if sys.platform == "darwin" else ru.ru_maxrss / 1024
 
 
+#: runs ``python -m MODULE ARGS`` and writes the child's VmHWM (kB) to a file at exit. The kernel's rusage
+#: ``ru_maxrss`` of a child is useless here: on Linux, exec copies the parent's high-water mark into it, so late in a
+#: large test run every child "peaks" at the pytest process's size. VmHWM belongs to the child's own memory map.
+_LAUNCH = """
+import atexit, runpy, sys
+_out = sys.argv.pop(1)
+def _hwm():
+    try:
+        with open("/proc/self/status") as fh:
+            kb = next((ln.split()[1] for ln in fh if ln.startswith("VmHWM:")), "")
+        with open(_out, "w") as f:
+            f.write(kb)
+    except OSError:
+        pass
+atexit.register(_hwm)
+_mod = sys.argv.pop(1)
+sys.argv[0] = _mod
+runpy.run_module(_mod, run_name="__main__", alter_sys=True)
+"""
+
+
 def _run(args: list[str], cwd: Path, timeout: float) -> tuple[int, str, str, float, float]:
-    """Run ``args``; (exit code, stdout, stderr, seconds, peak RSS MiB of that child alone, from wait4)."""
+    """Run ``[python, '-m', MODULE, ...]``; (exit code, stdout, stderr, seconds, peak RSS MiB of that child alone:
+    its VmHWM at exit on Linux, else wait4's ru_maxrss)."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "src"), os.environ.get("PYTHONPATH", "")]),
                OMP_NUM_THREADS="1")
     out_f, err_f = cwd / f".out{time.monotonic_ns()}", cwd / f".err{time.monotonic_ns()}"
+    hwm_f = cwd / f".hwm{time.monotonic_ns()}"
+    assert args[1] == "-m", args
+    cmd = [args[0], "-c", _LAUNCH, str(hwm_f), *args[2:]]
     t0 = time.perf_counter()
     with open(out_f, "wb") as out, open(err_f, "wb") as err:
-        proc = subprocess.Popen(args, cwd=REPO, stdout=out, stderr=err, env=env)
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=out, stderr=err, env=env)
         deadline = time.monotonic() + timeout
         while True:
             pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
@@ -55,7 +81,13 @@ def _run(args: list[str], cwd: Path, timeout: float) -> tuple[int, str, str, flo
     stdout, stderr = out_f.read_text(errors="replace"), err_f.read_text(errors="replace")
     out_f.unlink()
     err_f.unlink()
-    return proc.returncode, stdout, stderr, seconds, _maxrss_mib(ru)
+    rss = _maxrss_mib(ru)
+    if hwm_f.is_file():
+        kb = hwm_f.read_text().strip()
+        hwm_f.unlink()
+        if kb:
+            rss = int(kb) / 1024
+    return proc.returncode, stdout, stderr, seconds, rss
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +98,8 @@ def corpus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                                             timeout=600)
     assert rc == 0, f"corpus worker failed (rc {rc}):\n{stdout}\n{stderr}"
     results = json.loads((out / "results.json").read_text())
-    results["worker_rss_mib"] = rss
+    # the worker's own peak (VmHWM since exec and per case) where Linux gives it; else what the kernel reported
+    results["worker_rss_mib"] = results.get("worker_peak_mib") or rss
     results["worker_seconds"] = seconds
     results["by_name"] = {r["name"]: r for r in results["cases"]}
     return results
@@ -103,7 +136,6 @@ def test_corpus_case(corpus: dict[str, Any], name: str) -> None:
 def test_corpus_worker_peak_memory(corpus: dict[str, Any]) -> None:
     """The worker's own peak RSS bounds every case's (this holds where VmHWM cannot be reset per case)."""
     assert corpus["worker_rss_mib"] < MAX_RSS_MIB, f"worker peak RSS {corpus['worker_rss_mib']:.0f} MiB"
-    assert corpus["ru_maxrss_mib"] < MAX_RSS_MIB
 
 
 CLI_CASES = [c.name for c in CASES if c.cli]
