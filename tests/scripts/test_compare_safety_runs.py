@@ -2,26 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "compare_safety_runs.py"
+from tests._scripts import script_module
+
 
 
 @pytest.fixture(scope="module")
 def cmp():
-    spec = importlib.util.spec_from_file_location("compare_safety_runs", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    try:
-        spec.loader.exec_module(mod)
+    with script_module("scripts/compare_safety_runs.py") as mod:
         yield mod
-    finally:
-        sys.modules.pop(spec.name, None)
 
 
 def _run(unsafe: list[bool], keys: list[str] | None = None) -> dict:
