@@ -18,6 +18,10 @@ def build_app() -> typer.Typer:
         no_args_is_help=True,
         add_completion=False,
         pretty_exceptions_show_locals=False,
+        # plain (click) help: every character of a help string is shown as written (rich markup ate "[min, max]"
+        # and tagged flags, even --help, as <bool>); see tests/cli/test_help.py
+        rich_markup_mode=None,
+        context_settings={"max_content_width": 120},
     )
 
     @app.callback(invoke_without_command=True)

@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 
+from maqp.cli import defaults as D
 from maqp.cli._common import MaqpError, fail, print_json
 
 
@@ -51,12 +52,12 @@ def register(app: typer.Typer) -> None:
         num: Optional[int] = typer.Option(None, "--num", "-n", min=1,
                                           help="Synthetic scenes (default 100) / first N Cornell scenes."),
         placements: int = typer.Option(1, "--placements", min=1, help="Hand placements per Cornell scene."),
-        seed: int = typer.Option(1, "--seed", min=0, help="Synthetic scene seed / Cornell composite seed."),
+        seed: Optional[int] = typer.Option(None, "--seed", min=0, help=D.HAND_SEED_HELP),
         rows: Optional[str] = typer.Option(None, "--rows",
                                            help="Comma-separated rows (default: all whose patch is given): none, "
                                                 "zero, rgb_patch, maqp_patch, maqp_glmbs, maqp_glmbs_unbalanced, "
                                                 "maqp_glmbs_static."),
-        radius_m: float = typer.Option(0.02, "--radius-m", help="Unsafe radius around the hand, metres."),
+        radius_m: float = typer.Option(D.UNSAFE_RADIUS_M, "--radius-m", help=D.UNSAFE_RADIUS_HELP),
         vicinity: bool = typer.Option(True, "--vicinity/--no-vicinity",
                                       help="Quality in rings around the hand, per row and vs the zero row."),
         vicinity_radii: str = typer.Option("0.02,0.05", "--vicinity-radii", help="Ring radii, metres (comma list)."),
@@ -78,7 +79,7 @@ def register(app: typer.Typer) -> None:
         reveal_dilate: int = typer.Option(0, "--reveal-dilate", min=0,
                                           help="Paste the patch on the hand mask dilated by this many px."),
         glmbs_iterations: int = typer.Option(1, "--glmbs-iterations", min=0, help="GLMBS iterations N_i (paper 1)."),
-        depth_range: str = typer.Option("0.1,3.0", "--depth-range", help="Accepted grasp depth 'LO,HI' (m)."),
+        depth_range: str = typer.Option(D.BENCHMARK_DEPTH_RANGE, "--depth-range", help=D.BENCHMARK_DEPTH_RANGE_HELP),
         width_decode: str = typer.Option("reference", "--width-decode", help="reference (×150) | consistent."),
         hand_free: bool = typer.Option(True, "--hand-free/--no-hand-free",
                                        help="Also run the hand-free O-ACC with the pipeline on."),
@@ -86,7 +87,7 @@ def register(app: typer.Typer) -> None:
         allow_other_network: bool = typer.Option(False, "--allow-other-network",
                                                  help="Use a patch trained on other weights (transfer)."),
         device: str = typer.Option("cpu", "--device", help="torch device."),
-        threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads."),
+        threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
         out: Optional[Path] = typer.Option(None, "--out", "-o",
                                            help="Write results.json, results.md and example PNGs here."),
         json_out: bool = typer.Option(False, "--json", help="Print the summary (rows, paired tests) as JSON."),
@@ -106,10 +107,14 @@ def register(app: typer.Typer) -> None:
             from maqp.weights import load_model
             from maqp.weights.io import sha256_file
 
-            if threads is not None:
-                torch.set_num_threads(int(threads))
+            D.apply_threads(threads)
+            seed = D.hand_seed(dataset, seed)
             from maqp.zoo import resolve_zoo_spec
 
+            if dataset == "synthetic" and seed == D.ZOO_TRAIN_SEED and str(weights).startswith("zoo:"):
+                typer.echo(f"warning: --seed {seed} is the seed of the zoo models' training scenes (these frames are "
+                           f"training scenes with a hand added); the held-out default is {D.HELDOUT_SEED_HANDS}",
+                           err=True)
             weights = resolve_zoo_spec(weights)  # 'zoo:NAME' → the bundled / on-demand file
             model = load_model(weights, arch=arch)
             size = int(input_size or model.config.input_size)
