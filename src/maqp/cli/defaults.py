@@ -28,6 +28,9 @@ def apply_threads(threads: int | None) -> int:
     return n
 
 
+PROGRESS_HELP = ("Progress on stderr: a live bar on a terminal, one line per phase otherwise (--no-progress or "
+                 "--json: quiet).")
+
 #: ``maqp run``: the robot's reach (reference code: 0.1 < z < 0.8 m); :class:`maqp.safety.SafeGraspConfig`
 ROBOT_DEPTH_RANGE = "0.1,0.8"
 ROBOT_DEPTH_RANGE_HELP = "Accepted grasp depth LO,HI in metres: the robot's reach (the reference code's 0.1 < z < 0.8)."

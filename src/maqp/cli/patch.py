@@ -9,6 +9,7 @@ from typing import Any, Optional
 
 import typer
 
+from maqp.cli import defaults as D
 from maqp.cli._common import MaqpError, fail, print_json
 
 
@@ -68,10 +69,9 @@ def hand_photo_overlap(patch_meta: dict[str, Any] | None, root: Optional[Path], 
 
 
 def _setup_threads(threads: int) -> None:
-    import torch
+    from maqp.cli.defaults import apply_threads
 
-    if threads > 0:
-        torch.set_num_threads(threads)
+    apply_threads(threads)
 
 
 def load_network(arch: Optional[str], weights: Path, input_size: Optional[int], channels_last: bool):
@@ -132,26 +132,31 @@ def register(app: typer.Typer) -> None:
         dataset: str = typer.Option("cornell", "--dataset", "-d", help="cornell | jacquard | ocid | synthetic"),
         root: Optional[Path] = typer.Option(None, "--root", "-r", help="Dataset folder (not for synthetic)."),
         out: Path = typer.Option(..., "--out", "-o", help="Output folder (checkpoints, logs, previews)."),
-        epochs: int = typer.Option(50, "--epochs", min=1),
-        steps_per_epoch: int = typer.Option(1000, "--steps-per-epoch", min=1),
-        batch_size: int = typer.Option(8, "--batch-size", min=1),
-        lr: float = typer.Option(0.03, "--lr"),
+        epochs: int = typer.Option(50, "--epochs", min=1, help="Epochs (paper 50)."),
+        steps_per_epoch: int = typer.Option(1000, "--steps-per-epoch", min=1,
+                                     help="Optimiser steps per epoch (paper 1000)."),
+        batch_size: int = typer.Option(8, "--batch-size", min=1, help="Images per step (paper 8)."),
+        lr: float = typer.Option(0.03, "--lr", help="Adam learning rate of the patch (reference 0.03)."),
         lr_depth: Optional[float] = typer.Option(None, "--lr-depth", help="Separate lr of the depth patch."),
         lr_milestones: str = typer.Option("0.6,0.8", "--lr-milestones", help="Fractions of the schedule where lr ×= gamma."),
-        lr_gamma: float = typer.Option(0.1, "--lr-gamma"),
+        lr_gamma: float = typer.Option(0.1, "--lr-gamma", help="lr factor at each --lr-milestones point."),
         amsgrad: bool = typer.Option(True, "--amsgrad/--no-amsgrad", help="Adam's AMSGrad variant (reference: on)."),
         init: str = typer.Option("hdpos", "--init", help="hdpos (U RGB, clipped N(0,σp) depth) | uniform (U both)."),
         modalities: str = typer.Option("rgbd", "--modalities", help="rgbd | rgb | depth (which patches are pasted)."),
         sigma_p: float = typer.Option(0.1, "--sigma-p", help="Std of the depth-patch initialisation."),
         depth_range: str = typer.Option("0,1", "--depth-range", help="Value range of the depth patch (0,1 or -1,1)."),
-        rgb_range: str = typer.Option("0,1", "--rgb-range"),
-        min_scale: float = typer.Option(0.1, "--min-scale"),
-        max_scale: float = typer.Option(1.0, "--max-scale"),
+        rgb_range: str = typer.Option("0,1", "--rgb-range", help="Value range LO,HI of the RGB patch."),
+        min_scale: float = typer.Option(0.1, "--min-scale", help="Smallest patch side, as a fraction of the input "
+                                                                  "size S."),
+        max_scale: float = typer.Option(1.0, "--max-scale", help="Largest patch side, as a fraction of S."),
         loss: str = typer.Option("paper", "--loss", help="paper (masked statistics) | qfaap-code (reference code)."),
-        alpha_var: float = typer.Option(0.1, "--alpha-var"),
-        beta_diff: float = typer.Option(0.1, "--beta-diff"),
-        gamma_tv: float = typer.Option(0.5, "--gamma-tv"),
-        tv_floor: float = typer.Option(0.1, "--tv-floor"),
+        alpha_var: float = typer.Option(0.1, "--alpha-var", help="α: weight of the quality variance under "
+                                                                    "the patch in L_q."),
+        beta_diff: float = typer.Option(0.1, "--beta-diff", help="β: weight of L_d (min quality under the "
+                                                                    "patch vs max outside)."),
+        gamma_tv: float = typer.Option(0.5, "--gamma-tv", help="γ: weight of the total variation term."),
+        tv_floor: float = typer.Option(0.1, "--tv-floor", help="Floor of the total variation: γ·max(L_tv, "
+                                                                    "floor)."),
         soft_weight: float = typer.Option(0.0, "--soft-weight",
                                           help="Weight of the smooth Q-ACC surrogate term (extension; 0 = paper)."),
         soft_tau: float = typer.Option(0.05, "--soft-tau", help="Temperature of the Q-ACC surrogate."),
@@ -183,21 +188,25 @@ def register(app: typer.Typer) -> None:
         vicinity_margin: float = typer.Option(0.1, "--vicinity-margin",
                                               help="Hinge margin (raw quality units) below the far peak."),
         vicinity_topk: int = typer.Option(16, "--vicinity-topk", min=1, help="Top-k mean used as a smooth maximum."),
-        seed: int = typer.Option(0, "--seed"),
+        seed: int = typer.Option(0, "--seed", help="Seed of the patch initialisation, batches and placements."),
         augment: bool = typer.Option(False, "--augment/--no-augment", help="Random rotate/zoom copies of the train set."),
         augment_copies: int = typer.Option(4, "--augment-copies", min=1, help="Augmented copies per image (--augment)."),
-        eval_scales: int = typer.Option(8, "--eval-scales", min=1),
+        eval_scales: int = typer.Option(8, "--eval-scales", min=1,
+                                        help="Stratified scales of the per-epoch and final evaluation."),
         eval_positions: int = typer.Option(1, "--eval-positions", min=1, help="Per-epoch evaluation placements per scale."),
         eval_every: int = typer.Option(1, "--eval-every", min=0, help="Evaluate every N epochs (0: never)."),
         final_positions: int = typer.Option(4, "--final-positions", min=0,
                                             help="Final evaluation positions per scale (0: none)."),
-        checkpoint_every: int = typer.Option(50, "--checkpoint-every", min=0),
+        checkpoint_every: int = typer.Option(50, "--checkpoint-every", min=0,
+                                              help="Save the resume state every N steps (and at every epoch end; "
+                                                   "0: epoch ends only)."),
         resume: bool = typer.Option(True, "--resume/--no-resume", help="Resume from OUT/state.json if present."),
-        threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch default)."),
+        threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
         channels_last: bool = typer.Option(True, "--channels-last/--no-channels-last",
                                            help="Run the network in channels_last (faster on CPU)."),
-        tensorboard: bool = typer.Option(True, "--tensorboard/--no-tensorboard"),
-        progress: bool = typer.Option(True, "--progress/--no-progress"),
+        tensorboard: bool = typer.Option(True, "--tensorboard/--no-tensorboard",
+                                          help="Write TensorBoard scalars to OUT/tb."),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),
         data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", help="Dataset option KEY=VALUE."),
         as_json: bool = typer.Option(False, "--json", help="Print a JSON summary at the end."),
     ) -> None:
@@ -284,19 +293,20 @@ def register(app: typer.Typer) -> None:
         patch: Path = typer.Option(..., "--patch", "-p", help="Patch folder (patch.safetensors) or file."),
         arch: Optional[str] = typer.Option(None, "--arch", "-a", help="Architecture (default: from the weights)."),
         weights: Path = typer.Option(..., "--weights", "-w", help="Network weights (.safetensors)."),
-        dataset: str = typer.Option("cornell", "--dataset", "-d"),
-        root: Optional[Path] = typer.Option(None, "--root", "-r"),
+        dataset: str = typer.Option("cornell", "--dataset", "-d", help="cornell | jacquard | ocid | synthetic"),
+        root: Optional[Path] = typer.Option(None, "--root", "-r", help="Dataset folder (not for synthetic)."),
         split: str = typer.Option("test", "--split", help="test | train | all (seeded 90/10, seed 123)."),
         adapt: str = typer.Option("pqgd", "--adapt", help="none | pqgd (one PQGD step with the patch mask)."),
         scales: int = typer.Option(8, "--scales", min=1, help="Stratified scales in [min, max]."),
         positions: int = typer.Option(4, "--positions", min=1, help="Seeded positions per image and scale."),
-        min_scale: float = typer.Option(0.1, "--min-scale"),
-        max_scale: float = typer.Option(1.0, "--max-scale"),
+        min_scale: float = typer.Option(0.1, "--min-scale", help="Smallest patch side, as a fraction of S."),
+        max_scale: float = typer.Option(1.0, "--max-scale", help="Largest patch side, as a fraction of S."),
         seed: int = typer.Option(0, "--seed", help="Seed of the placement schedule."),
-        batch_size: int = typer.Option(8, "--batch-size", min=1),
-        pqgd_alpha: float = typer.Option(0.008, "--pqgd-alpha"),
-        pqgd_eps: float = typer.Option(8 / 255, "--pqgd-eps"),
-        pqgd_iterations: int = typer.Option(1, "--pqgd-iterations", min=0),
+        batch_size: int = typer.Option(8, "--batch-size", min=1, help="Images per forward pass."),
+        pqgd_alpha: float = typer.Option(0.008, "--pqgd-alpha", help="PQGD step size α."),
+        pqgd_eps: float = typer.Option(8 / 255, "--pqgd-eps", show_default="8/255",
+                                       help="PQGD perturbation bound ε (L-inf)."),
+        pqgd_iterations: int = typer.Option(1, "--pqgd-iterations", min=0, help="PQGD iterations (paper 1)."),
         value_clip: str = typer.Option("input", "--value-clip", help="input (code: min/max of x') | unit | none."),
         timing: bool = typer.Option(True, "--timing/--no-timing", help="Measure runtimes (batch 8 and 1 frame)."),
         allow_other_network: bool = typer.Option(False, "--allow-other-network",
@@ -311,18 +321,22 @@ def register(app: typer.Typer) -> None:
                                             help="Synthetic hand silhouettes (--mask-source hands)."),
         hand_bank_seed: int = typer.Option(1001, "--hand-bank-seed",
                                            help="Seed of the synthetic silhouettes (training uses the patch seed, 0)."),
-        hands_split_seed: int = typer.Option(0, "--hands-split-seed"),
-        hands_train_fraction: float = typer.Option(0.5, "--hands-train-fraction"),
+        hands_split_seed: int = typer.Option(0, "--hands-split-seed", help="Seed of the photo train/eval split "
+                                                                          "(as in patch train)."),
+        hands_train_fraction: float = typer.Option(0.5, "--hands-train-fraction",
+                                                   help="Training fraction of the photo split (as in patch train)."),
         hand_length: str = typer.Option("0.4,1.0", "--hand-length", help="Hand length LO,HI, fractions of S."),
-        over_prob: float = typer.Option(0.5, "--over-prob"),
-        reveal_dilate_px: int = typer.Option(0, "--reveal-dilate-px", min=0),
+        over_prob: float = typer.Option(0.5, "--over-prob", help="Probability a hand is placed partly over an object."),
+        reveal_dilate_px: int = typer.Option(0, "--reveal-dilate-px", min=0,
+                                             help="Reveal the patch on the hand mask dilated by N px (0: the mask)."),
         vicinity: bool = typer.Option(True, "--vicinity/--no-vicinity",
                                       help="Ring quality around the square / mask vs zeroing alone and clean (px)."),
         vicinity_px_per_m: float = typer.Option(1000.0, "--vicinity-px-per-m",
                                                 help="Pixel rings: radius px = r_m × this (2 cm → 20 px)."),
-        threads: int = typer.Option(0, "--threads", min=0),
-        channels_last: bool = typer.Option(True, "--channels-last/--no-channels-last"),
-        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt"),
+        threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
+        channels_last: bool = typer.Option(True, "--channels-last/--no-channels-last",
+                                           help="Run the network in channels_last (faster on CPU)."),
+        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", help="Dataset option KEY=VALUE (repeatable)."),
         out_json: Optional[Path] = typer.Option(None, "--out", help="Also write the JSON result to this file."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     ) -> None:
