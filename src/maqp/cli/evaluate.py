@@ -79,8 +79,8 @@ def register(app: typer.Typer) -> None:
         width_decode: str = typer.Option("reference", "--width-decode",
                                          help="reference (x150, the public numbers) | consistent (inverse of the "
                                               "training normalisation)."),
-        batch_size: int = typer.Option(8, "--batch-size", min=1),
-        device: str = typer.Option("cpu", "--device"),
+        batch_size: int = typer.Option(8, "--batch-size", min=1, help="Images per forward pass."),
+        device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
         data_opt: Optional[list[str]] = typer.Option(None, "--data-opt",
                                                      help="Extra dataset option KEY=VALUE (repeatable), e.g. "
                                                           "num_scenes=200."),
@@ -93,7 +93,8 @@ def register(app: typer.Typer) -> None:
         strict_depth: bool = typer.Option(False, "--strict-depth",
                                           help="Refuse depth that does not look like metres (median > 20 m, or "
                                                "readings > 10 km) instead of warning."),
-        num_figures: int = typer.Option(12, "--num-figures", min=0),
+        num_figures: int = typer.Option(12, "--num-figures", min=0,
+                                        help="Prediction figures written to --figures."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object (o_acc, n, successes, samples)."),
     ) -> None:
         """Top-1 O-ACC (IoU > 0.25 and |angle difference| <= 30 deg) of a network on a dataset, unaugmented."""

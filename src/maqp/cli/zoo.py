@@ -8,6 +8,7 @@ from typing import Optional
 
 import typer
 
+from maqp.cli import defaults as D
 from maqp.cli._common import MaqpError, fail, print_json
 
 zoo_app = typer.Typer(help="The bundled model zoo: networks trained by maqp on hand-free synthetic scenes.",
@@ -62,13 +63,13 @@ def evaluate_cmd(
                                               help="Pre-rendered hand folder (--seed 1003 --hands always)."),
     sets: str = typer.Option("single,clutter,hands", "--sets", help="Comma-separated subset of "
                                                                     "single,clutter,hands."),
-    radius: float = typer.Option(0.02, "--radius", min=0.0, help="Hand margin in metres."),
+    radius: float = typer.Option(D.UNSAFE_RADIUS_M, "--radius-m", "--radius", min=0.0, help=D.UNSAFE_RADIUS_HELP),
     width_decode: str = typer.Option("consistent", "--width-decode", help="consistent | reference."),
-    device: str = typer.Option("cpu", "--device"),
+    device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """O-ACC on held-out single-object and cluttered synthetic scenes, and the hand-grasp rate (top-1 grasp centre
-    on the hand or within --radius of it) on scenes with a hand; deterministic (fixed seeds, no augmentation)."""
+    on the hand or within --radius-m of it) on scenes with a hand; deterministic (fixed seeds, no augmentation)."""
     from maqp.experiments.zoo import evaluate_zoo
     from maqp.weights import load_model
     from maqp.zoo import get_recipe, zoo_path
@@ -157,7 +158,7 @@ def train_cmd(
     install_dir: Optional[Path] = typer.Option(None, "--install-dir",
                                                help="Where NAME.safetensors goes [$MAQP_ZOO_DIR or "
                                                     "~/.cache/maqp/zoo]."),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no log lines."),
     as_json: bool = typer.Option(False, "--json", help="Print the training summary as JSON."),
 ) -> None:
     """Train zoo model NAME by its recipe (maqp train loop: Adam 1e-3, batch 8, smooth-L1, rotate/zoom
