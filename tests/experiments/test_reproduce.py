@@ -6,8 +6,6 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import sys
-import types
 from pathlib import Path
 
 import pytest
@@ -21,7 +19,8 @@ from maqp.errors import ConfigError
 from maqp.experiments.paper import TABLES, paper_value
 from maqp.experiments.tables import build_tables, render_markdown
 
-MICRO = ["reproduce", "--budget", "micro", "--threads", "1"]
+#: the micro budget on a random 96-px GG-CNN2 (--no-zoo: the zoo model is a 300-px network, ~10x the compute)
+MICRO = ["reproduce", "--budget", "micro", "--threads", "1", "--no-zoo"]
 
 
 def _invoke(args: list[str]):
@@ -78,6 +77,12 @@ def test_smoke_budget_fills_every_column(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "smoke" / "tables.json").read_text())
     assert [t["id"] for t in doc["tables"]] == [1, 2, 3, 4, 5]
+    # no weights given: the bundled zoo model of the smoke network, not a random init
+    w = json.loads((tmp_path / "smoke" / "runs" / "table1" / f"{rp.SMOKE_NETWORK}__maqp.json").read_text())["weights"]
+    from maqp.zoo import zoo_path
+
+    assert w["source"] == "zoo" and w["path"] == "zoo:ggcnn2_synth_rgbd"
+    assert w["sha256"] == _sha(zoo_path("ggcnn2_synth_rgbd"))
     for t in doc["tables"]:
         assert t["rows"]
         for row in t["rows"]:
@@ -246,13 +251,36 @@ def test_parsers() -> None:
         rp.get_budget("huge")
 
 
-def test_zoo_entry_matches_the_row_name_only(monkeypatch) -> None:
-    fake = types.ModuleType("maqp.zoo")
-    fake.available = lambda: ["ggcnn2_synth_rgbd", "grconvnet_synth_rgbd"]  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "maqp.zoo", fake)
+def test_zoo_entry_finds_the_real_bundled_zoo(tmp_path, monkeypatch) -> None:
+    """The real ``maqp.zoo`` (no fake): every bundled row is found; SE-ResUNet (on demand) only once produced."""
+    from maqp.zoo import ZOO_DIR
+
+    monkeypatch.setenv("MAQP_ZOO_DIR", str(tmp_path / "user_zoo"))  # an empty user zoo
     assert rp.zoo_entry("ggcnn2") == "ggcnn2_synth_rgbd"
-    assert rp.zoo_entry("ggcnn") is None  # 'ggcnn2…' is not a GG-CNN
-    assert rp.zoo_entry("grconvnet") == "grconvnet_synth_rgbd"
+    assert rp.zoo_entry("ggcnn") == "ggcnn_synth_rgbd"  # not 'ggcnn2_synth_rgbd'
+    assert rp.zoo_entry("grconvnet") == "grconvnet_synth_rgbd_ch16"
+    assert rp.zoo_entry("fcgnet") == "fcgnet_synth_rgbd"
+    assert rp.zoo_entry("seresunet") is None
+    assert rp._zoo_path("ggcnn2_synth_rgbd") == str(ZOO_DIR / "ggcnn2_synth_rgbd.safetensors")
+    (tmp_path / "user_zoo").mkdir()
+    shutil.copy(ZOO_DIR / "ggcnn2_synth_rgbd.safetensors", tmp_path / "user_zoo" / "seresunet_synth_rgbd.safetensors")
+    assert rp.zoo_entry("seresunet") == "seresunet_synth_rgbd"
+
+
+def test_smoke_plan_uses_the_bundled_zoo_when_no_weights_are_given(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("MAQP_ZOO_DIR", str(tmp_path / "user_zoo"))
+    plan = rp.make_plan(rp.ReproduceConfig(budget="smoke", out=str(tmp_path / "o")))
+    assert list(plan.networks) == [rp.SMOKE_NETWORK]  # one network: CI time as with the random one
+    net = plan.networks[rp.SMOKE_NETWORK]
+    assert (net.source, net.path, net.arch, net.input_size) == ("zoo", "zoo:ggcnn2_synth_rgbd", "ggcnn2", 300)
+    assert set(plan.unavailable) == set(rp.NETWORKS) - {rp.SMOKE_NETWORK}
+    plan = rp.make_plan(rp.ReproduceConfig(budget="smoke", out=str(tmp_path / "o"), use_zoo=False))
+    assert plan.networks[rp.SMOKE_NETWORK].source == "random"
+    # a budget that is not smoke runs every row the zoo has
+    plan = rp.make_plan(rp.ReproduceConfig(budget="cpu", dataset="synthetic", out=str(tmp_path / "o")))
+    assert {n: p.source for n, p in plan.networks.items()} == {n: "zoo" for n in ("ggcnn", "ggcnn2", "grconvnet",
+                                                                                   "fcgnet")}
+    assert "seresunet" in plan.unavailable
 
 
 class _Tiny(nn.Module):

@@ -67,7 +67,8 @@ NETWORK_PRIORITY: tuple[str, ...] = ("grconvnet", "ggcnn2", "ggcnn", "fcgnet", "
 #: N_i of the Table 5 variant where the ε-projection binds
 NI_BOUND = 5
 
-#: the network a smoke run uses when no weights are given (the fastest row on a CPU; random init)
+#: the network a smoke run uses when no weights are given (the fastest row on a CPU): its zoo model, or a random
+#: init with --no-zoo
 SMOKE_NETWORK = "ggcnn2"
 
 #: default architecture of a paper row when a network is created (random init) or trained
@@ -163,7 +164,8 @@ BUDGETS: Mapping[str, Budget] = MappingProxyType(
     {
         "micro": Budget(
             name="micro",
-            description="test-only: the smoke budget with 2 patch steps, one test image, 96-px random networks",
+            description="test-only: the smoke budget with 2 patch steps, one test image, 96-px random networks "
+            "(with --no-zoo; else the zoo model)",
             patch_epochs=1, patch_steps=2, patch_batch=2, eval_scales=1, eval_positions=1, timing_repeats=1,
             timing_warmup=0, max_train_images=2, max_test_images=1, max_all_images=2, synthetic_scenes=12,
             train_epochs=1, train_steps=1, train_batch=2, random_weights=True, random_input_size=96,
@@ -171,8 +173,8 @@ BUDGETS: Mapping[str, Budget] = MappingProxyType(
         "smoke": Budget(
             name="smoke",
             description="a few minutes: 3 patch steps of batch 2 on 4 train images, 2 test images, one placement "
-            "per image; synthetic data when no root is given, random weights when none are available (plumbing, "
-            "not a measurement)",
+            "per image; synthetic data when no root is given; without weights one network, GG-CNN2, from the "
+            "bundled zoo (random weights with --no-zoo) (plumbing, not a measurement)",
             patch_epochs=1, patch_steps=3, patch_batch=2, eval_scales=1, eval_positions=1, timing_repeats=1,
             timing_warmup=0, max_train_images=4, max_test_images=2, max_all_images=4, synthetic_scenes=20,
             train_epochs=1, train_steps=2, train_batch=2, random_weights=True,
@@ -406,45 +408,32 @@ def _zoo_module() -> Any | None:
 
 
 def _zoo_names(zoo: Any) -> list[str]:
-    for fn in ("available", "list_zoo", "list_models", "names", "list_names"):
-        f = getattr(zoo, fn, None)
-        if callable(f):
-            try:
-                return [str(n) for n in f()]
-            except Exception:  # noqa: BLE001 - a zoo that cannot list itself is treated as empty
-                return []
-    for attr in ("ZOO", "MODELS", "ENTRIES"):
-        v = getattr(zoo, attr, None)
-        if isinstance(v, Mapping):
-            return [str(k) for k in v]
-    return []
+    """The zoo models whose weight file is present (bundled, or produced on demand), in the zoo's order."""
+    return [e.name for e in zoo.list_zoo() if e.path is not None]
 
 
 def zoo_entry(network: str) -> str | None:
-    """The name of a bundled zoo model standing for paper row ``network`` (``maqp.zoo``), or None."""
+    """The name of a present zoo model standing for paper row ``network`` (``maqp.zoo.list_zoo``), or None.
+
+    A zoo name stands for a row when it is the row name followed by ``_`` (``ggcnn2_synth_rgbd`` for ``ggcnn2``;
+    it does not stand for ``ggcnn``); a recipe without a weight file (``seresunet_synth_rgbd`` until
+    ``maqp zoo train`` produced it) does not count.
+    """
     zoo = _zoo_module()
     if zoo is None:
         return None
-    names = _zoo_names(zoo)
-    for name in names:
+    for name in _zoo_names(zoo):
         base = name.lower()
-        if base == network or base.startswith(network + "_") or base.startswith(network + "-"):
+        if base == network or base.startswith(network + "_"):
             return name
     return None
 
 
-def _zoo_path(name: str) -> str | None:
-    zoo = _zoo_module()
-    for fn in ("path", "zoo_path", "weights_path", "resolve", "get_path"):
-        f = getattr(zoo, fn, None)
-        if callable(f):
-            try:
-                p = f(name)
-            except Exception:  # noqa: BLE001
-                continue
-            if p is not None and Path(str(p)).is_file():
-                return str(p)
-    return None
+def _zoo_path(name: str) -> str:
+    """The weight file of zoo model ``name`` (:func:`maqp.zoo.zoo_path`; WeightsError when absent)."""
+    from maqp.zoo import zoo_path
+
+    return str(zoo_path(name))
 
 
 def _load_network_file(path: str, arch: str | None, network: str, what: str) -> Any:
@@ -633,10 +622,11 @@ def make_plan(config: ReproduceConfig) -> Plan:
         n, why = next(iter(unavailable.items()))
         raise WeightsError(f"--networks {n}: weights missing for {NETWORKS[n]} — {why}")
     if not explicit and budget.random_weights and not cfg.train_missing:
-        # smoke: the rows with weights, else one network (SMOKE_NETWORK) with a random init
-        real = {k: v for k, v in networks.items() if v.source != "random"}
-        if real:
-            networks = real
+        # smoke: the rows with weights given (--weights, --weights-dir), else one network (SMOKE_NETWORK): its zoo
+        # model when the zoo has one, a random init otherwise (the other zoo rows would only add minutes)
+        given = {k: v for k, v in networks.items() if v.source in ("user", "weights-dir")}
+        if given:
+            networks = given
         else:
             first = SMOKE_NETWORK if SMOKE_NETWORK in networks else next(iter(networks))
             networks = {first: networks[first]}
