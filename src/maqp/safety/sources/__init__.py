@@ -8,7 +8,8 @@
 ...         frame.rgb, frame.depth, frame.intrinsics     # uint8 H×W×3, float32 H×W metres (0 = hole), Intrinsics
 
 Sources: :class:`ReplaySource` (``replay:DIR``), :class:`RealSenseSource` (``realsense[:SERIAL]``,
-``realsense-bag:FILE``; optional pyrealsense2), :class:`SyntheticLiveSource` (``synthetic[:SEED]``). The frame
+``realsense-bag:FILE``; optional pyrealsense2), :class:`SyntheticLiveSource` (``synthetic[:SEED]``),
+:class:`RosbagSource` (``rosbag:PATH``: ROS 1/2 bags and MCAP; optional rosbags). The frame
 contract (error frames, depth sanitising, missing intrinsics) is in :mod:`maqp.safety.sources.frame`.
 """
 
@@ -21,7 +22,7 @@ from maqp.safety.sources.frame import BaseSource, Frame, FrameSource, error_fram
 
 __all__ = ["Frame", "FrameSource", "BaseSource", "create_source", "SCHEMES", "sanitize_depth", "make_frame",
            "error_frame", "ReplaySource", "RealSenseSource", "SyntheticLiveSource", "rs_frames_to_frame",
-           "rs_intrinsics_to_intrinsics"]
+           "rs_intrinsics_to_intrinsics", "RosbagSource"]
 
 _LAZY = {
     "ReplaySource": "maqp.safety.sources.replay",
@@ -29,6 +30,7 @@ _LAZY = {
     "rs_frames_to_frame": "maqp.safety.sources.realsense",
     "rs_intrinsics_to_intrinsics": "maqp.safety.sources.realsense",
     "SyntheticLiveSource": "maqp.safety.sources.synthetic",
+    "RosbagSource": "maqp.safety.sources.rosbag",
 }
 
 

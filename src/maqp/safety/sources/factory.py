@@ -9,6 +9,8 @@ spec                        source
 ``realsense-bag:FILE``      :class:`RealSenseSource` playing back a recording (``.bag`` / ``.db3``)
 ``synthetic``               :class:`SyntheticLiveSource`, seed 0
 ``synthetic:SEED``          :class:`SyntheticLiveSource` with that (non-negative integer) seed
+``rosbag:PATH``             :class:`~maqp.safety.sources.rosbag.RosbagSource`: a ROS 1 ``.bag``, a ROS 2 bag
+                            folder, a ``.db3`` or ``.mcap`` file (optional ``rosbags``; no ROS install)
 ==========================  ==========================================================================
 
 Keyword arguments go to the source's constructor; one it does not take is a ConfigError naming it and listing the
@@ -31,6 +33,8 @@ SCHEMES = {
     "realsense": "realsense[:SERIAL] — a live RealSense D4xx camera (needs pyrealsense2)",
     "realsense-bag": "realsense-bag:FILE — play back a RealSense recording (.bag/.db3; needs pyrealsense2)",
     "synthetic": "synthetic[:SEED] — a synthetic tabletop scene with a moving hand",
+    "rosbag": "rosbag:PATH — colour + aligned depth + CameraInfo topics of a ROS 1/2 bag (.bag, bag folder, .db3, "
+              ".mcap; needs rosbags)",
 }
 
 
@@ -87,6 +91,14 @@ def create_source(spec: str, **kw: Any) -> Any:
             if seed < 0:
                 raise ConfigError(f"source {spec!r}: the seed must be a non-negative integer, got {seed}")
         return _call(SyntheticLiveSource, spec, {"seed": seed}, kw)
+    if scheme == "rosbag":
+        from maqp.safety.sources.rosbag import RosbagSource
+
+        if not arg:
+            raise ConfigError("source 'rosbag' needs a bag: rosbag:FILE.bag | rosbag:BAG_FOLDER | rosbag:FILE.mcap")
+        if not Path(arg).exists():
+            raise DataError(f"source {spec!r}: the ROS bag {arg!r} does not exist")
+        return _call(RosbagSource, spec, {"path": arg}, kw)
     hint = ""
     if not sep and Path(spec).is_dir():
         hint = f" (to replay that folder, write 'replay:{spec}')"
