@@ -545,10 +545,15 @@ class SafeGraspPipeline:
         patch: the :class:`maqp.patch.PatchPair` (required for ``'maqp'`` and ``'patch'``), of side S.
         config: :class:`SafeGraspConfig`.
         device: where the network runs (default: the model's device).
+        temporal: a :class:`maqp.safety.temporal.TemporalReuse` for a stream of consecutive frames (``'maqp'``
+            only): GLMBS runs only when the hand mask changed past its thresholds, else the last adapted patch is
+            revealed through the new mask (``flags['adapt']`` says ``'refresh: REASON'`` or ``'reused'``). None =
+            adapt on every frame.
     """
 
     def __init__(self, model: nn.Module, segmenter: Any = None, patch: Any = None,
-                 config: SafeGraspConfig | None = None, device: torch.device | str | None = None) -> None:
+                 config: SafeGraspConfig | None = None, device: torch.device | str | None = None,
+                 temporal: Any = None) -> None:
         from maqp.patch import PatchPair, check_patch_for_network, freeze
 
         self.config = cfg = config if config is not None else SafeGraspConfig()
@@ -593,6 +598,7 @@ class SafeGraspPipeline:
             self.modalities = cfg.glmbs.modalities or patch.modalities
         self.glmbs = GLMBS(self.net, dataclasses.replace(cfg.glmbs, modalities=self.modalities)) \
             if cfg.protection == "maqp" else None
+        self.temporal = temporal if cfg.protection == "maqp" else None
         from maqp.grasp.metrics import width_decode_scale
 
         self.postprocess = dataclasses.replace(cfg.postprocess,
@@ -646,6 +652,9 @@ class SafeGraspPipeline:
             res.fail(f"pipeline_error: {type(e).__name__}: {e}")
         if res.status != "ok":
             res.grasp = None
+        if self.temporal is not None and ("adapt" not in res.flags or res.status.startswith(
+                ("invalid_network_output", "pipeline_error"))):
+            self.temporal.reset()  # no protection on this frame: never carry an adaptation across the gap
         self._sync()
         res.timings["total"] = time.perf_counter() - t0
         return res
@@ -776,10 +785,15 @@ class SafeGraspPipeline:
         if protect:
             t = time.perf_counter()
             m_rev = _dilate(m_crop, cfg.reveal_dilate_px)
-            x_p = self._insert(x, m_rev)
+            tr = self.temporal
+            why = None if tr is None else tr.refresh_reason(m_rev)
+            reuse = tr is not None and why is None  # the hand barely moved: the last adaptation, one forward
+            x_p = tr.reveal(x, m_rev) if reuse else self._insert(x, m_rev)
             self._sync()
             T["patch"] = time.perf_counter() - t
-            if cfg.protection == "maqp":
+            if reuse:
+                flags["adapt"] = "reused"
+            elif cfg.protection == "maqp":
                 assert self.glmbs is not None
                 t = time.perf_counter()
                 with self._autocast():
@@ -790,6 +804,10 @@ class SafeGraspPipeline:
                 res.rho = float(g.rho[0]) if bool(g.rho_valid[0]) else None
                 flags["rho_valid"] = bool(g.rho_valid[0])
                 flags["glmbs_iterations"] = int(g.iterations)
+                if tr is not None:
+                    assert self.patch is not None
+                    tr.store(g.x_adv, m_rev, *self.patch.as_input(self.in_channels, self.modalities))
+                    flags["adapt"] = f"refresh: {why}"
             t = time.perf_counter()
             prot = self._forward(x_p)
             self._sync()
