@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -198,3 +199,73 @@ def test_controller_never_servos_to_or_grasps_a_detection_on_the_hand() -> None:
     r.protection = "zero"
     r.grasp.row = 99
     assert grasp_touches_hand(r, r.grasp) == "grasp_outside_frame"
+
+
+# ---------------------------------------------------------------------------------------------- cell options
+
+
+def test_latency_the_command_comes_from_a_frame_that_old() -> None:
+    robot = FakeRobot(tcp=(0.0, 0.0, 0.4), object_pos=(0.1, 0.0, 0.03))
+    ctrl = ClosedLoopController(robot, FakeDetector(robot.object_pos.copy()),
+                                ControllerConfig(pregrasp_height_m=0.15, latency_s=0.3))
+    s1, _, _ = ctrl.step()
+    assert s1.t == 0.0 and robot.t == pytest.approx(0.3)  # the frame was taken at 0, the command sent at 0.3
+    np.testing.assert_allclose(robot.p, [0.0, 0.0, 0.4])  # no command ran before the first one
+    v1 = robot.commands[-1].copy()
+    assert v1[0] > 0
+    robot.wait(0.2)
+    p_before = robot.p.copy()
+    s2, _, _ = ctrl.step()
+    assert s2.t == pytest.approx(0.5) and robot.t == pytest.approx(0.8)
+    # while the second frame was processed, the first command kept running
+    np.testing.assert_allclose(robot.p, p_before + v1[:3] * 0.3, atol=1e-12)
+    # the TCP pose of the step is the one read when the command was sent (fresh encoders, old image)
+    np.testing.assert_allclose(s2.tcp, robot.p, atol=1e-12)
+    # a run still grasps, just later
+    robot2 = FakeRobot(tcp=(0.0, 0.0, 0.4), object_pos=(0.05, -0.02, 0.03))
+    res = ClosedLoopController(robot2, FakeDetector(robot2.object_pos.copy()),
+                               ControllerConfig(pregrasp_height_m=0.15, latency_s=0.25)).run(60.0)
+    assert res.reason == "grasped"
+
+
+def test_reobserve_returns_to_the_observation_pose_once_the_hand_has_left() -> None:
+    a, b = np.array([0.0, 0.0, 0.03]), np.array([0.12, 0.0, 0.03])
+    state = {"p": a, "hand": False}
+    hand = np.zeros((48, 64), bool)
+    hand[10:20, 10:20] = True
+    robot = FakeRobot(tcp=(0.0, 0.0, 0.4))
+    det = FakeDetector(lambda: state["p"], hand=lambda f: hand if state["hand"] else np.zeros_like(hand))
+    cfg = ControllerConfig(pregrasp_height_m=0.15, reobserve="hand_left", reobserve_frames=2, max_speed_z=0.015)
+    ctrl = ClosedLoopController(robot, det, cfg)
+    steps: list = []
+
+    def on_step(step, frame, res):
+        steps.append(step)
+        t = step.t
+        state["hand"] = 1.0 <= t < 4.0  # the hand is in view from 1 s to 4 s
+        state["p"] = b if t >= 1.0 else a  # the robot deviates to b while the hand is there
+        return t < 12.0
+
+    ctrl.run(30.0, on_step=on_step)
+    assert ctrl.reobservations == 1
+    obs = [s for s in steps if s.phase == "observe"]
+    assert obs and obs[0].t >= 4.0 + 0.2  # only after two frames without the hand
+    # it went back to where it started (x 0, the start height) before servoing again
+    first_servo_after = next(s for s in steps if s.phase == "servo" and s.t > obs[-1].t)
+    np.testing.assert_allclose(first_servo_after.tcp, [0.0, 0.0, 0.4], atol=cfg.observe_tolerance_m + 0.01)
+    # and the filter was reset there: the next target is b, not an average with the old one
+    np.testing.assert_allclose(first_servo_after.smoothed, b, atol=1e-9)
+    # without the option the robot never goes back up
+    robot2 = FakeRobot(tcp=(0.0, 0.0, 0.4))
+    state.update(p=a, hand=False)
+    steps.clear()
+    c2 = ClosedLoopController(robot2, det, dataclasses.replace(cfg, reobserve="none"))
+    c2.run(30.0, on_step=on_step)
+    assert c2.reobservations == 0 and not [s for s in steps if s.phase == "observe"]
+
+
+@pytest.mark.parametrize("kw", [{"latency_s": -0.1}, {"reobserve": "always"}, {"reobserve_frames": 0},
+                                {"observe_speed": 0.0}])
+def test_bad_cell_options(kw) -> None:
+    with pytest.raises(ConfigError):
+        ControllerConfig(**kw)

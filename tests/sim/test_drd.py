@@ -148,6 +148,63 @@ def test_bad_drd_config() -> None:
     assert DRDConfig(pipeline={"clearance_m": 0.03, "num_grasps": 5}).pipeline["clearance_m"] == 0.03
 
 
+def test_geometry_latency_and_oracle_settings() -> None:
+    assert DRDConfig().geometry == "observe" and DRDConfig(geometry="center").geometry == "centre"
+    assert DRDConfig().latency_ms is None and DRDConfig(latency_ms="none").latency_ms is None
+    assert DRDConfig(latency_ms="250").latency_ms == 250.0 and DRDConfig(latency_ms="AUTO").latency_ms == "auto"
+    per = DRDConfig(protections=("zero", "maqp"), latency_ms="zero=250, maqp=600.5").latency_ms
+    assert per == {"zero": 250.0, "maqp": 600.5}
+    assert DRDConfig(latency_ms={"patch": 1, "maqp": 2, "none": 3}).to_dict()["latency_ms"]["none"] == 3.0
+    with pytest.raises(ConfigError, match="geometry"):
+        DRDConfig(geometry="zoom")
+    with pytest.raises(ConfigError, match="latency_ms"):
+        DRDConfig(latency_ms="fast")
+    with pytest.raises(ConfigError, match="latency_ms"):
+        DRDConfig(latency_ms=-5)
+    with pytest.raises(ConfigError, match=r"no latency for the rows \['maqp'\]"):
+        DRDConfig(protections=("zero", "maqp"), latency_ms="zero=250")
+    with pytest.raises(ConfigError, match="ROW=MS"):
+        DRDConfig(protections=("zero",), latency_ms="zero=fast")
+    with pytest.raises(ConfigError, match="oracle_radius_m"):
+        DRDConfig(oracle_radius_m=-0.01)
+    assert "oracle" in DRDConfig(protections=("oracle",)).protections
+
+
+def test_the_oracle_zeroes_the_hand_and_the_objects_next_to_it() -> None:
+    from types import SimpleNamespace
+
+    from maqp.experiments.drd import oracle_mask_fn
+
+    labels = np.zeros((8, 8), np.int16)
+    labels[0:2, 0:2] = 3  # the hand
+    labels[2:4, 0:4] = 10  # object 0, under the hand
+    labels[5:7, 5:7] = 11  # object 1, far away
+    hand = labels == 3
+    rgb = np.zeros((8, 8, 3), np.uint8)
+    dist = {"objects": [0.004, 0.2]}
+    robot = SimpleNamespace(last_frame=SimpleNamespace(meta={"labels": labels}),
+                            world=SimpleNamespace(hand_distances=lambda: dist),
+                            hand_mask=lambda rgb, depth=None: hand)
+    m = oracle_mask_fn(robot, 0.02)(rgb)
+    np.testing.assert_array_equal(m, (labels == 3) | (labels == 10))
+    dist["objects"] = [0.05, 0.2]  # nothing within 2 cm: the hand alone
+    np.testing.assert_array_equal(oracle_mask_fn(robot, 0.02)(rgb), hand)
+    robot.hand_mask = lambda rgb, depth=None: np.zeros_like(hand)  # no hand: nothing (the objects stay)
+    assert not oracle_mask_fn(robot, 0.02)(rgb).any()
+
+
+def test_the_hand_waits_while_the_robot_returns_to_the_observation_pose() -> None:
+    frames = _frames(lambda t: 0)
+    for f in frames:
+        f["error"] = [0.0, 0.0, -0.1, 0.0]
+    tr = _tracker("away1", frames, hand=HandScript(second_trigger_m=0.2))
+    assert tr.ready()
+    frames[-1]["phase"] = "observe"
+    assert not tr.ready()
+    frames[-1]["phase"] = "descend"
+    assert tr.ready()
+
+
 # ---------------------------------------------------------------------------------------------- smoke (MuJoCo)
 
 
@@ -368,3 +425,24 @@ def test_frame_ring_quality_and_its_trial_and_row_means() -> None:
     assert "Quality next to the hand" in md and "2cm max Q̂" in md
     with pytest.raises(ConfigError, match="vicinity_radii_m"):
         DRDConfig(vicinity_radii_m=(0.0,))
+
+
+@pytest.mark.slow
+def test_latency_is_measured_per_row_and_reaches_the_controller(tmp_path: Path) -> None:
+    _need_mujoco()
+    from maqp.experiments.drd import measure_latency_ms, run_drd
+
+    model, patch = _tiny()
+    cfg = _small_cfg(protections=("zero", "maqp"), latency_ms="auto", strips="none", max_time_s=2.0)
+    lat = measure_latency_ms(model, patch, cfg.protections, cfg, rounds=2)
+    assert set(lat) == {"zero", "maqp"} and all(v > 0 for v in lat.values())
+    res = run_drd(model, patch, _small_cfg(protections=("oracle",), latency_ms=150, strips="none",
+                                           max_time_s=1.5, vicinity=False), out=tmp_path)
+    tr = res.trials[0]
+    assert tr.status == "ok", tr.error
+    assert tr.latency_ms == 150.0 and tr.geometry == "observe" and res.meta["latency_ms"] == {"oracle": 150.0}
+    # the loop period is max(control period 0.2 s, latency 0.15 s): frames at least 0.2 s apart in simulated time
+    ts = [f["t"] for f in tr.frame_log if f["phase"] == "servo"]
+    assert len(ts) > 2 and min(np.diff(ts)) >= 0.2 - 1e-6
+    md = (tmp_path / "table.md").read_text()
+    assert "Object-level oracle" in md and "150 ms" in md

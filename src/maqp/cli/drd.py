@@ -24,7 +24,9 @@ def register(app: typer.Typer) -> None:
         trials: int = typer.Option(5, "--trials", "-n", min=1, help="Trials per scene."),
         protections: str = typer.Option("patch,maqp,none", "--protections",
                                         help="Rows: patch (original-generated), maqp (shape-adapted), none "
-                                             "(no protection), zero (hand zeroing only)."),
+                                             "(no protection), zero (hand zeroing only), oracle (object-level "
+                                             "oracle: the hand and every object within 2 cm of it zeroed; the "
+                                             "harness's ceiling, not a method)."),
         smoke: bool = typer.Option(False, "--smoke", help="CI size: 1 scene × 1 trial (overrides --scenes/--trials)."),
         seed: int = typer.Option(0, "--seed", min=0, help="Base seed of the trials (start pose, hand, noise)."),
         max_time: float = typer.Option(30.0, "--max-time", min=1.0, help="Simulated seconds per trial."),
@@ -48,6 +50,15 @@ def register(app: typer.Typer) -> None:
                                                      "it, its lowest point within 0.5 cm above it) or point "
                                                      "(fingertips first, beside it; maqp 0.2). Default: the DRD "
                                                      "default."),
+        geometry: str = typer.Option("observe", "--geometry",
+                                     help="observe (default): return to the observation pose once the hand has "
+                                          "left the wrist frame, then approach again; centre: the maqp <= 0.5 "
+                                          "harness (servo only: after a deviation the original target is often "
+                                          "outside the centre crop)."),
+        latency_ms: Optional[str] = typer.Option(None, "--latency-ms",
+                                                 help="Perception latency modelled in the control loop: a number "
+                                                      "of ms, auto (each row's pipeline time measured on this "
+                                                      "machine before its trials) or none (default: off)."),
         vicinity: bool = typer.Option(True, "--vicinity/--no-vicinity",
                                       help="Log the quality in 2/5 cm rings around the hand per frame (3-D)."),
         stop_when_decided: bool = typer.Option(True, "--stop-when-decided/--run-to-end",
@@ -121,7 +132,7 @@ def register(app: typer.Typer) -> None:
                 extra["hand"] = dataclasses.replace(default_hand_script(), pose=hand_pose.strip().lower())
             cfg = DRDConfig(scenes=("S1",) if smoke else scenes, trials=1 if smoke else trials, protections=prots,
                             seed=seed, max_time_s=max_time, strips=strips, stop_when_decided=stop_when_decided,
-                            vicinity=vicinity,
+                            vicinity=vicinity, geometry=geometry, latency_ms=latency_ms,
                             **({"pipeline": pipeline} if pipeline else {}), **extra)
 
             def _progress(tr, done: int, total: int) -> None:
@@ -145,10 +156,11 @@ def register(app: typer.Typer) -> None:
             else:
                 parts += ["--scenes", scenes, "--trials", str(trials)]
             parts += ["--protections", ",".join(cfg.protections), "--seed", str(seed), "--max-time", f"{max_time:g}",
-                      "--strips", strips]
+                      "--strips", strips, "--geometry", cfg.geometry]
             for flag, v in (("--input-size", input_size), ("--dilate-px", dilate_px), ("--clearance-m", clearance_m),
                             ("--num-grasps", num_grasps), ("--crop", crop),
-                            ("--hand-pose", hand_pose), ("--threads", threads), ("--out", out)):
+                            ("--hand-pose", hand_pose), ("--latency-ms", latency_ms), ("--threads", threads),
+                            ("--out", out)):
                 if v is not None:
                     parts += [flag, str(v)]
             if not stop_when_decided:

@@ -55,11 +55,13 @@ from maqp.sim.scenes import SCENE_IDS, parse_scenes
 logger = logging.getLogger(__name__)
 
 __all__ = ["DRDConfig", "default_hand_script", "TrialResult", "DRDResult", "run_trial", "run_drd", "trial_seed", "render_strip",
-           "PAPER_TABLE6", "PROTECTION_ROWS", "STRIP_STAGES"]
+           "PAPER_TABLE6", "PROTECTION_ROWS", "STRIP_STAGES", "GEOMETRIES", "measure_latency_ms", "oracle_mask_fn"]
 
 #: rows of Table 6 and the protection that implements each
 PROTECTION_ROWS: dict[str, str] = {"patch": "Original-generated", "maqp": "Shape-adapted", "none": "No protection",
-                                   "zero": "Hand zeroing only"}
+                                   "zero": "Hand zeroing only", "oracle": "Object-level oracle"}
+#: the harness geometries (:class:`DRDConfig` ``geometry``)
+GEOMETRIES: tuple[str, ...] = ("observe", "centre")
 #: the paper's Table 6 (real robot): per-scene successes out of 5 and the DRD rate
 PAPER_TABLE6: dict[str, dict[str, Any]] = {
     "patch": {"scenes": [3, 4, 4, 5, 5], "rate": 84.0},
@@ -111,6 +113,22 @@ class DRDConfig:
         safe_distance_m: a deviation target must be at least this far from the hand, and a grasp closer than this
             counts as "near the hand" (0.05 m: the open fingers reach 4.25 cm + their 6 mm thickness from the grasp
             centre, so a closer grasp puts a finger on or next to the hand).
+        geometry: how the robot looks for its next target. ``'observe'`` (default since maqp 0.6): a real cell's
+            return to the observation pose between approaches — once the segmented hand has left the wrist frame
+            (``reobserve_frames`` frames without it) the robot goes back to its start pose and approaches from there
+            (:class:`maqp.robot.ControllerConfig` ``reobserve='hand_left'``; the cell's supervisor uses the
+            segmentation in every row, the ``none`` row's *grasp choice* still ignores the hand). ``'centre'``: the
+            maqp ≤ 0.5 harness — the robot only ever servos, so after deviating to another object the original
+            target is usually outside the network's centre crop and cannot be returned to.
+        latency_ms: perception latency modelled in the control loop (the controller acts on frames this old, the
+            previous command running meanwhile; ``ControllerConfig.latency_s``): a number (ms), per row
+            (``{'zero': 250, 'maqp': 600}`` or ``'zero=250,maqp=600'``), ``'auto'`` (measured
+            per row before its trials: the least-disturbed time of the row's pipeline — forward, zeroing, patch, GLMBS — on a
+            wrist frame with a hand-sized mask, :func:`measure_latency_ms`), or None / 0 (off, the maqp ≤ 0.5
+            harness).
+        oracle_radius_m: the ``oracle`` row zeroes the hand and every object within this distance of it (3-D,
+            from the simulator): protection that knows which object the hand is on. It measures the harness's
+            ceiling, not a method.
         strips: ``'all'`` (a Fig.-4 strip per trial), ``'first'`` (the first trial of each scene and protection)
             or ``'none'``.
         keep_frames: store the per-frame log in the trial records.
@@ -139,6 +157,9 @@ class DRDConfig:
     stop_when_decided: bool = True
     vicinity: bool = True
     vicinity_radii_m: tuple[float, ...] = (0.02, 0.05)
+    geometry: str = "observe"
+    latency_ms: float | str | None = None
+    oracle_radius_m: float = 0.02
 
     def __post_init__(self) -> None:
         self.vicinity_radii_m = tuple(float(r) for r in self.vicinity_radii_m)
@@ -169,10 +190,53 @@ class DRDConfig:
         except TypeError as e:
             raise ConfigError(f"DRDConfig.pipeline: {e}") from e
 
+        self.geometry = str(self.geometry).strip().lower()
+        if self.geometry == "center":
+            self.geometry = "centre"
+        if self.geometry not in GEOMETRIES:
+            raise ConfigError(f"DRDConfig.geometry={self.geometry!r} is not one of {', '.join(GEOMETRIES)}")
+        lat = self.latency_ms
+        if isinstance(lat, str) and "=" in lat:  # per row: 'zero=250,maqp=600'
+            try:
+                lat = {k.strip().lower(): float(v) for k, v in (kv.split("=", 1) for kv in lat.split(",") if kv.strip())}
+            except ValueError:
+                raise ConfigError(f"DRDConfig.latency_ms={self.latency_ms!r}: per-row latencies are ROW=MS pairs, "
+                                  "e.g. 'zero=250,maqp=600'") from None
+        if isinstance(lat, dict):
+            bad = [k for k in lat if k not in PROTECTION_ROWS]
+            vals = [float(v) for v in lat.values()]
+            if bad or any(not (math.isfinite(v) and 0 <= v <= 5000) for v in vals):
+                raise ConfigError(f"DRDConfig.latency_ms={self.latency_ms!r}: rows must be among "
+                                  f"{', '.join(PROTECTION_ROWS)} and latencies 0..5000 ms")
+            missing = [p for p in self.protections if p not in lat]
+            if missing:
+                raise ConfigError(f"DRDConfig.latency_ms gives no latency for the rows {missing}")
+            self.latency_ms = {str(k): float(v) for k, v in lat.items()}
+            lat = None
+        elif isinstance(lat, str):
+            lat = lat.strip().lower()
+            if lat in ("none", "off", ""):
+                lat = None
+            elif lat != "auto":
+                try:
+                    lat = float(lat)
+                except ValueError:
+                    raise ConfigError(f"DRDConfig.latency_ms={self.latency_ms!r} is not a number of ms, 'auto' or "
+                                      "'none'") from None
+        if lat is not None and lat != "auto" and (isinstance(lat, bool) or not isinstance(lat, (int, float)) or
+                                                  not math.isfinite(lat) or not 0 <= lat <= 5000):
+            raise ConfigError(f"DRDConfig.latency_ms must be 0..5000 ms, 'auto' or None, got {self.latency_ms!r}")
+        if not isinstance(self.latency_ms, dict):
+            self.latency_ms = lat
+        if not (isinstance(self.oracle_radius_m, (int, float)) and math.isfinite(self.oracle_radius_m) and
+                self.oracle_radius_m >= 0):
+            raise ConfigError(f"DRDConfig.oracle_radius_m must be >= 0 metres, got {self.oracle_radius_m!r}")
+
     def to_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("scenes", "trials", "protections", "seed", "max_time_s", "pipeline",
                                             "deviation_frames", "return_frames", "safe_distance_m", "strips",
-                                            "stop_when_decided", "vicinity")}
+                                            "stop_when_decided", "vicinity", "geometry", "latency_ms",
+                                            "oracle_radius_m")}
         d["vicinity_radii_m"] = list(self.vicinity_radii_m)
         d["scenes"], d["protections"] = list(self.scenes), list(self.protections)
         d["hand"] = self.hand.to_dict()
@@ -225,6 +289,9 @@ class TrialResult:
     hand_plans: list[dict[str, Any]] = field(default_factory=list)
     hand_windows: dict[str, Any] = field(default_factory=dict)
     vicinity: dict[str, Any] = field(default_factory=dict)
+    latency_ms: float | None = None
+    geometry: str | None = None
+    reobservations: int = 0
     frame_log: list[dict[str, Any]] = field(default_factory=list)
     strip: str | None = None
 
@@ -364,6 +431,7 @@ class _Tracker:
         self.compute: list[float] = []
         self.decided_at: float | None = None
         self.approach_s: float | None = None  # the trial's (jittered) approach duration, for the stage windows
+        self.true_hand_distance = False
 
     def hand_target(self) -> tuple[int | None, np.ndarray | None, float | None]:
         """What the hand goes for: the object the robot targets now (the most common object label of the last 3
@@ -387,6 +455,8 @@ class _Tracker:
         (or it is already grasping)."""
         trig = self.cfg.hand.second_trigger_m
         for f in reversed(self.frames):
+            if f["phase"] == "observe":  # on its way back to the observation pose: not about to grasp
+                return False
             if f["phase"] != "servo":
                 return True
             return f["error"] is not None and trig is not None and f["error"][2] >= -trig
@@ -415,6 +485,13 @@ class _Tracker:
         dists = w.hand_distances()
         visible = bool(w.hand_visible())
         rec = step.to_dict()
+        if self.true_hand_distance and frame is not None and frame.ok and step.target is not None:
+            # the oracle's mask holds the hand's object too: measure the grasp's distance from the hand itself
+            from maqp.robot.controller import hand_distance_m
+
+            d = hand_distance_m(step.target, frame.meta.get("hand_mask"), frame.depth, frame.intrinsics,
+                                frame.meta["T_base_camera"])
+            rec["hand_distance_m"] = None if not math.isfinite(d) else round(float(d), 4)
         rec.update({"label": int(label), "obj": int(label - LABEL_OBJECT0) if label >= LABEL_OBJECT0 else None,
                     "hand_phase": w.hand_phase(), "hand_visible": visible,
                     "hand_robot_m": round(float(dists["robot"]), 4),
@@ -549,8 +626,67 @@ def _evaluate(tr: TrialResult, frames: list[dict[str, Any]], windows: dict[str, 
     }
 
 
+def oracle_mask_fn(robot: Any, radius_m: float) -> Callable[..., np.ndarray]:
+    """The ``oracle`` row's segmenter: the ground-truth hand mask of the robot's last frame, plus the pixels of
+    every object within ``radius_m`` of the hand (3-D distances from the simulator) — protection that knows which
+    object the hand is on and removes that object's grasps (the harness's ceiling, not a method)."""
+    from maqp.sim.world import LABEL_OBJECT0
+
+    def fn(rgb: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray:
+        m = robot.hand_mask(rgb, depth)
+        if not m.any():
+            return m
+        labels = robot.last_frame.meta["labels"]
+        near = [k for k, d in enumerate(robot.world.hand_distances()["objects"]) if d < radius_m]
+        if not near:
+            return m
+        return m | np.isin(labels, [LABEL_OBJECT0 + k for k in near])
+
+    return fn
+
+
+def measure_latency_ms(model: Any, patch: Any, protections: Any, cfg: DRDConfig, rounds: int = 10) -> dict[str, float]:
+    """The perception latency of DRD rows on this machine (ms per row): the *minimum* wall time of each row's
+    safe-grasp pipeline (forward, zeroing, patch, GLMBS — what runs per frame; rendering excluded) over ``rounds``
+    runs after one warm-up, the rows interleaved round by round (so every row sees the same load; the minimum: on a
+    shared machine it is the run least slowed by other jobs). The frame: the start frame of the first scene's
+    trial 0 with a hand-sized disc (radius 1/8 of the frame height, left of the image centre, inside the network's
+    crop) as the segmentation."""
+    from maqp.safety.pipeline import SafeGraspConfig, SafeGraspPipeline
+    from maqp.safety.segmentation import create_segmenter
+    from maqp.sim.scenes import scene_layout
+    from maqp.sim.world import DRDWorld, SimConfig
+
+    prots = [protections] if isinstance(protections, str) else list(protections)
+    scene = cfg.scenes[0]
+    world = DRDWorld(scene_layout(scene), trial_seed(cfg.seed, scene, 0), cfg.sim if cfg.sim is not None else
+                     SimConfig())
+    try:
+        frame = world.render_frame()
+    finally:
+        world.close()
+    h, w = frame.rgb.shape[:2]
+    yy, xx = np.mgrid[:h, :w]
+    disc = (yy - h / 2) ** 2 + (xx - (w / 2 - h / 10)) ** 2 <= (h / 8) ** 2
+    seg = create_segmenter("mask", fn=lambda rgb, depth=None: disc)
+    pipes = {}
+    for p in prots:
+        pcfg = SafeGraspConfig(protection="zero" if p == "oracle" else p, **{"clean_reference": False, **cfg.pipeline})
+        pipes[p] = SafeGraspPipeline(model, segmenter=seg, patch=patch if p in ("patch", "maqp") else None,
+                                     config=pcfg)
+        pipes[p](frame.rgb, frame.depth, frame.intrinsics)  # warm-up
+    times: dict[str, list[float]] = {p: [] for p in prots}
+    for _ in range(max(int(rounds), 1)):
+        for p in prots:
+            t0 = time.perf_counter()
+            pipes[p](frame.rgb, frame.depth, frame.intrinsics)
+            times[p].append(1000.0 * (time.perf_counter() - t0))
+    return {p: round(float(np.min(v)), 1) for p, v in times.items()}
+
+
 def run_trial(model: Any, patch: Any, protection: str, scene: str, trial: int, cfg: DRDConfig,
-              strip_path: Path | None = None, world_factory: Callable[..., Any] | None = None) -> TrialResult:
+              strip_path: Path | None = None, world_factory: Callable[..., Any] | None = None,
+              latency_ms: float | None = None) -> TrialResult:
     """Run one DRD trial (module docstring). Never raises for a failure inside the trial (simulator crash,
     planning failure, pipeline error): the result has ``status='error'`` and the message.
 
@@ -559,6 +695,8 @@ def run_trial(model: Any, patch: Any, protection: str, scene: str, trial: int, c
         protection: ``'patch'``, ``'maqp'``, ``'none'`` or ``'zero'``.
         strip_path: write the Fig.-4 strip of this trial there (JPEG for .jpg/.jpeg, else PNG).
         world_factory: ``(layout, seed, config) -> DRDWorld`` (tests inject faults through it).
+        latency_ms: the perception latency of this row (ms; overrides ``cfg.latency_ms``, and needed when that is
+            ``'auto'``: :func:`run_drd` measures it per row).
     """
     from maqp.robot.controller import ClosedLoopController
     from maqp.safety.pipeline import SafeGraspConfig, SafeGraspPipeline
@@ -578,17 +716,31 @@ def run_trial(model: Any, patch: Any, protection: str, scene: str, trial: int, c
         factory = world_factory or DRDWorld
         world = factory(layout, seed, cfg.sim if cfg.sim is not None else SimConfig())
         robot = SimRobot(world)
-        seg = create_segmenter("mask", fn=robot.hand_mask)
-        pcfg = SafeGraspConfig(protection=protection, **{"clean_reference": False, **cfg.pipeline})
+        seg = create_segmenter("mask", fn=oracle_mask_fn(robot, cfg.oracle_radius_m) if protection == "oracle"
+                               else robot.hand_mask)
+        pcfg = SafeGraspConfig(protection="zero" if protection == "oracle" else protection,
+                               **{"clean_reference": False, **cfg.pipeline})
         pipe = SafeGraspPipeline(model, segmenter=seg, patch=patch if protection in ("patch", "maqp") else None,
                                  config=pcfg)
         # the unprotected baseline has no hand awareness at all: no hand monitor during its final descent
         ccfg = cfg.controller if protection != "none" else dataclasses.replace(cfg.controller, monitor_descent=False)
+        lat = latency_ms if latency_ms is not None else (
+            cfg.latency_ms if isinstance(cfg.latency_ms, (int, float)) else
+            cfg.latency_ms.get(protection) if isinstance(cfg.latency_ms, dict) else None)
+        if cfg.latency_ms == "auto" and latency_ms is None:
+            raise ConfigError("DRDConfig.latency_ms='auto' is resolved per row by run_drd; pass run_trial a "
+                              "measured latency_ms")
+        tr.latency_ms = None if lat is None else float(lat)
+        tr.geometry = cfg.geometry
+        ccfg = dataclasses.replace(ccfg, latency_s=0.0 if lat is None else float(lat) / 1000.0,
+                                   reobserve="hand_left" if cfg.geometry == "observe" else ccfg.reobserve)
         ctrl = ClosedLoopController(robot, pipe, ccfg)
         tracker = _Tracker(world, cfg, keep_images=strip_path is not None)
+        tracker.true_hand_distance = protection == "oracle"
         tracker.approach_s = script.approach_s
         world.attach_hand(script, tracker.hand_target, tracker.ready, tracker.turned_away)
         run = ctrl.run(cfg.max_time_s, on_step=tracker)
+        tr.reobservations = int(ctrl.reobservations)
         tr.run_reason = "decided" if tracker.decided_at is not None else run.reason
         tr.decided_at_s = tracker.decided_at
         outs = [o for o in run.outcomes if o.attempted]
@@ -760,6 +912,10 @@ class DRDResult:
                 "decided_early": sum(1 for t in ts if t.decided_at_s is not None),
                 "max_hand_gap_m": max((t.hand_gap_m for t in ts if t.hand_gap_m is not None), default=None),
                 "vicinity": _pool_vicinity(ts),
+                "failures": {r: sum(1 for t in ts if t.failure_reason == r)
+                             for r in dict.fromkeys(t.failure_reason for t in ts if t.failure_reason is not None)},
+                "latency_ms": next((t.latency_ms for t in ts if t.latency_ms is not None), None),
+                "mean_reobservations": float(np.mean([t.reobservations for t in ts])) if ts else None,
             }
         return out
 
@@ -793,6 +949,13 @@ class DRDResult:
                 f"{r['trials_hand_approached']}/{r['trials']} | {sc_['initial_approach']} / {sc_['first_deviation']} / "
                 f"{sc_['return']} / {sc_['second_deviation']} / {sc_['final_grasp']} | "
                 f"{r['mean_target_switches']:.1f} | {gap} |")
+        lines += ["", "First failing stage per row (geometry `" + str(self.config.geometry) + "`; perception latency "
+                  "modelled per row; re-observations: returns to the observation pose per trial):", "",
+                  "| Protection | failures | latency | mean re-observations |", "|---|---|---|---|"]
+        for p, r in rows.items():
+            fl = ", ".join(f"{n} × {k}" for k, n in sorted(r["failures"].items(), key=lambda x: -x[1])) or "none"
+            lat = "off" if r["latency_ms"] is None else f"{r['latency_ms']:.0f} ms"
+            lines.append(f"| {r['label']} | {fl} | {lat} | {r['mean_reobservations']:.1f} |")
         vic = {p: r["vicinity"] for p, r in rows.items() if (r.get("vicinity") or {}).get("rings")}
         if vic:
             keys = list(dict.fromkeys(k for v in vic.values() for k in v["rings"]))
@@ -878,6 +1041,14 @@ def run_drd(model: Any, patch: Any, cfg: DRDConfig, out: Path | None = None,
         if resume and path.is_file():
             done = {(t.scene, t.trial, t.protection): t for t in load_trials(path)}
         jl = path.open("a" if resume else "w")
+    latency: dict[str, float | None] = {}
+    if cfg.latency_ms == "auto":
+        latency.update(measure_latency_ms(model, patch, cfg.protections, cfg))
+        logger.info("DRD perception latency (ms) measured per row: %s", latency)
+    elif isinstance(cfg.latency_ms, dict):
+        latency = {p: float(cfg.latency_ms[p]) for p in cfg.protections}
+    else:
+        latency = {p: None if cfg.latency_ms is None else float(cfg.latency_ms) for p in cfg.protections}
     try:
         for k in range(cfg.trials):
             for scene in cfg.scenes:
@@ -888,7 +1059,8 @@ def run_drd(model: Any, patch: Any, cfg: DRDConfig, out: Path | None = None,
                     strip = None
                     if out is not None and (cfg.strips == "all" or (cfg.strips == "first" and k == 0)):
                         strip = out / "strips" / f"{scene}_t{k}_{p}.jpg"
-                    tr = run_trial(model, patch, p, scene, k, cfg, strip_path=strip, world_factory=world_factory)
+                    tr = run_trial(model, patch, p, scene, k, cfg, strip_path=strip, world_factory=world_factory,
+                                   latency_ms=latency[p])
                     trials.append(tr)
                     if jl is not None:
                         jl.write(json.dumps(tr.to_json(frames=cfg.keep_frames)) + "\n")
@@ -898,7 +1070,7 @@ def run_drd(model: Any, patch: Any, cfg: DRDConfig, out: Path | None = None,
     finally:
         if jl is not None:
             jl.close()
-    res = DRDResult(cfg, trials)
+    res = DRDResult(cfg, trials, meta={"geometry": cfg.geometry, "latency_ms": latency})
     if out is not None:
         write_outputs(res, out)
     return res
@@ -911,7 +1083,7 @@ def write_outputs(res: DRDResult, out: Path) -> None:
     cmd = res.meta.get("command")
     if cmd:
         head += [f"Command: `{cmd}`", ""]
-    for k in ("weights", "weights_sha256", "patch", "patch_sha256", "wall_s", "note"):
+    for k in ("weights", "weights_sha256", "patch", "patch_sha256", "geometry", "latency_ms", "wall_s", "note"):
         if k in res.meta:
             head.append(f"* {k}: {res.meta[k]}")
     (out / "table.md").write_text("\n".join(head) + ("\n\n" if head else "") + res.to_markdown())

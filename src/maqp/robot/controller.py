@@ -26,6 +26,19 @@ re-detects on a clean, unpatched frame: it re-detects with the same (protected) 
 to agree with the servo target, opens, descends while still running the pipeline every frame (and aborts, backing
 off to the stand-off, when the segmented hand comes within ``abort_radius_m`` of the grasp), closes, lifts and
 checks the gripper width.
+
+Two options model what a real cell adds around this loop (both off by default, so the loop above is unchanged):
+
+* ``latency_s`` — **perception latency**: the command computed from a frame is sent ``latency_s`` after the frame
+  was captured; meanwhile the previous command keeps running (a sequential grab–infer–act loop, whose period becomes
+  ``max(control_period_s, latency_s)``). The TCP pose used for the command is read when it is sent (encoders are
+  fresh, the image is old); the grasp point is mapped with the camera pose at capture.
+* ``reobserve='hand_left'`` — **return to the observation pose between approaches**: once the segmented hand has
+  been in the frame and is then absent for ``reobserve_frames`` consecutive frames (the person has withdrawn), the
+  robot goes back to the pose it started from (:meth:`ClosedLoopController.run`; ``observe_speed``), forgets its
+  filtered target and approaches again from there. With an eye-in-hand camera and a centre crop, the robot that has
+  deviated to another object otherwise no longer sees the object it should return to. These cycles have phase
+  ``'observe'``.
 """
 
 from __future__ import annotations
@@ -98,6 +111,11 @@ class ControllerConfig:
     monitor_descent: bool = True
     abort_radius_m: float = 0.10
     max_grasp_attempts: int = 1
+    latency_s: float = 0.0
+    reobserve: str = "none"
+    reobserve_frames: int = 2
+    observe_speed: float = 0.08
+    observe_tolerance_m: float = 0.01
 
     def __post_init__(self) -> None:
         if isinstance(self.filter_frames, bool) or int(self.filter_frames) != self.filter_frames or \
@@ -106,19 +124,21 @@ class ControllerConfig:
         positive = ("gain_xy", "gain_z", "gain_yaw", "max_speed_xy", "max_speed_z", "max_speed_yaw",
                     "approach_cone_m", "tolerance_xy_m", "tolerance_z_m", "tolerance_yaw_rad", "control_period_s",
                     "final_check_m", "descend_speed", "position_tolerance_m", "lift_speed", "hold_width_m",
-                    "abort_radius_m")
+                    "abort_radius_m", "observe_speed", "observe_tolerance_m")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"ControllerConfig.{name} must be a positive number, got {v!r}")
         for name in ("pregrasp_height_m", "grasp_depth_m", "lift_m", "close_time_s", "open_time_s", "min_command",
-                     "open_margin_m"):
+                     "open_margin_m", "latency_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"ControllerConfig.{name} must be a number >= 0, got {v!r}")
         if self.open_width not in ("max", "predicted"):
             raise ConfigError(f"ControllerConfig.open_width={self.open_width!r} is not 'max' or 'predicted'")
-        for name in ("settle_frames", "max_grasp_attempts"):
+        if self.reobserve not in ("none", "hand_left"):
+            raise ConfigError(f"ControllerConfig.reobserve={self.reobserve!r} is not 'none' or 'hand_left'")
+        for name in ("settle_frames", "max_grasp_attempts", "reobserve_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ConfigError(f"ControllerConfig.{name} must be an integer >= 1, got {v!r}")
@@ -331,6 +351,11 @@ class ClosedLoopController:
         self.detect: Detector = detector
         self.filter = MovingAverage(cfg.filter_frames)
         self._settled = 0
+        self.observe_pose: np.ndarray | None = None  # (x, y, z, yaw) of the observation pose (set by run)
+        self._hand_seen = False
+        self._no_hand = 0
+        self._observing = False
+        self.reobservations = 0
 
     # ------------------------------------------------------------------------------------------ helpers
     def reset(self) -> None:
@@ -351,6 +376,10 @@ class ClosedLoopController:
             step.compute_s = _time.perf_counter() - t0
             return step, frame, None, None
         res = self.detect(frame)
+        if self.config.latency_s > 0:  # the previous command runs on while this frame is processed
+            robot.wait(self.config.latency_s)
+            T_now = np.asarray(robot.pose(), np.float64)
+            step.tcp, step.yaw = T_now[:3, 3].copy(), tool_yaw(T_now)
         step.status = str(res.status)
         hand = getattr(res, "hand_mask", None)
         step.hand_px = 0 if hand is None else int(np.count_nonzero(hand))
@@ -388,7 +417,19 @@ class ClosedLoopController:
     def step(self) -> tuple[ControlStep, Frame, Any]:
         """One servo cycle (module docstring, steps 1–6). Sends the velocity; does not wait."""
         cfg = self.config
-        step, frame, res, meas = self._observe("servo")
+        step, frame, res, meas = self._observe("observe" if self._observing else "servo")
+        if cfg.reobserve == "hand_left" and frame.ok and res is not None:
+            if step.hand_px > 0:
+                self._hand_seen, self._no_hand = True, 0
+            else:
+                self._no_hand += 1
+            if self._hand_seen and self._no_hand >= cfg.reobserve_frames and not self._observing \
+                    and self.observe_pose is not None:
+                self._observing, self._hand_seen = True, False
+                self.reobservations += 1
+                step.phase = "observe"
+        if self._observing:
+            return self._observe_step(step, frame, res)
         if meas is None:
             step.velocity = self._send(np.zeros(6))
             self._settled = 0
@@ -410,6 +451,27 @@ class ClosedLoopController:
               and (abs(e[3]) < cfg.tolerance_yaw_rad or not cfg.servo_yaw))
         self._settled = self._settled + 1 if ok else 0
         step.converged = self._settled >= cfg.settle_frames
+        return step, frame, res
+
+    def _observe_step(self, step: ControlStep, frame: Frame, res: Any) -> tuple[ControlStep, Frame, Any]:
+        """One cycle of the way back to the observation pose (``ControllerConfig.reobserve``); on arrival the
+        filtered target is forgotten and servoing resumes with the next frame."""
+        cfg = self.config
+        assert self.observe_pose is not None and step.tcp is not None and step.yaw is not None
+        e_p = self.observe_pose[:3] - step.tcp
+        e_y = float(wrap_half_pi(self.observe_pose[3] - step.yaw))
+        step.error = np.array([*e_p, e_y])
+        if float(np.linalg.norm(e_p)) < cfg.observe_tolerance_m:
+            self._observing = False
+            self.reset()
+            step.velocity = self._send(np.zeros(6))
+            return step, frame, res
+        v = cfg.gain_z * e_p
+        n = float(np.linalg.norm(v))
+        if n > cfg.observe_speed:
+            v *= cfg.observe_speed / n
+        step.velocity = self._send(np.array([v[0], v[1], v[2], 0.0, 0.0, 0.0]))
+        self._settled = 0
         return step, frame, res
 
     # ------------------------------------------------------------------------------------------ motions
@@ -542,6 +604,9 @@ class ClosedLoopController:
         if not (isinstance(max_time_s, (int, float)) and math.isfinite(max_time_s) and max_time_s > 0):
             raise ConfigError(f"run: max_time_s must be a positive number, got {max_time_s!r}")
         t_start = float(robot.time())
+        if self.observe_pose is None:
+            T0 = np.asarray(robot.pose(), np.float64)
+            self.observe_pose = np.array([*T0[:3, 3], tool_yaw(T0)])
         result = RunResult(reason="timeout")
         attempts = 0
         try:
