@@ -28,8 +28,8 @@ def apply_threads(threads: int | None) -> int:
     return n
 
 
-PROGRESS_HELP = ("Progress on stderr: a live bar on a terminal, one line per phase otherwise (--no-progress or "
-                 "--json: quiet).")
+PROGRESS_HELP = ("Progress on stderr: a live bar on a terminal (also with --json: stdout keeps the JSON), one line "
+                 "per phase when stderr is a file or pipe (none with --json).")
 
 #: ``maqp run``: the robot's reach (reference code: 0.1 < z < 0.8 m); :class:`maqp.safety.SafeGraspConfig`
 ROBOT_DEPTH_RANGE = "0.1,0.8"

@@ -20,6 +20,7 @@ import typer
 
 from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, prepare_output_dir, print_json,
                               with_one_line_warnings)
+from maqp.cli.defaults import PROGRESS_HELP
 
 _FIGURE = re.compile(r"^\d{4,}_(ok|fail)\.png$")
 
@@ -96,12 +97,15 @@ def register(app: typer.Typer) -> None:
         num_figures: int = typer.Option(12, "--num-figures", min=0,
                                         help="Prediction figures written to --figures."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object (o_acc, n, successes, samples)."),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help=PROGRESS_HELP),
     ) -> None:
         """Top-1 O-ACC (IoU > 0.25 and |angle difference| <= 30 deg) of a network on a dataset, unaugmented."""
         import warnings
 
-        from rich.progress import Progress
+        from maqp.progress import Progress
 
+        display = Progress.for_cli(progress, as_json)
+        display.start("preparing", None, info="loading torch, the network and the data")
         from maqp.data.checks import DepthUnitsWarning
         from maqp.evaluation import OAccConfig, evaluate_oacc
 
@@ -118,23 +122,25 @@ def register(app: typer.Typer) -> None:
             cfg = OAccConfig(width_decode=width_decode, batch_size=batch_size)  # type: ignore[arg-type]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", DepthUnitsWarning)  # summed up in one line below
-                if as_json:
-                    result = evaluate_oacc(model, ds, cfg, device=device)
-                else:
-                    with Progress(transient=True) as bar:
-                        task = bar.add_task("evaluating", total=len(ds))
-                        result = evaluate_oacc(model, ds, cfg, device=device,
-                                               progress=lambda k: bar.update(task, completed=k))
+                display.finish("preparing")
+                result = evaluate_oacc(model, ds, cfg, device=device,
+                                       progress=display.callback(f"O-ACC ({dataset}/{split})", len(ds)))
                 fig_paths = []
                 if want_figures:
                     from maqp.evaluation.figures import save_evaluation_figures
 
+                    display.start("figures", None, info=f"up to {num_figures} PNGs")
                     prepare_output_dir(figures, "--figures", overwrite, _is_figure, "an earlier evaluation's figures")
                     fig_paths = save_evaluation_figures(model, ds, result, figures, limit=num_figures)
+                    display.finish("figures")
         except MaqpError as e:
+            display.close()
             fail(str(e))
         except OSError as e:
+            display.close()
             fail_os(e)
+        finally:
+            display.close()
         depth_warnings = dict(getattr(ds, "depth_warnings", {}) or {})
         if depth_warnings:
             first = next(iter(depth_warnings.values()))

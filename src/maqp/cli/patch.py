@@ -11,6 +11,26 @@ import typer
 
 from maqp.cli import defaults as D
 from maqp.cli._common import MaqpError, fail, print_json
+from maqp.interrupt import EXIT_INTERRUPTED
+
+
+def _phase(display: Any, name: str) -> Any:
+    """``cb(done, total)`` for :func:`maqp.patch.evaluate_patch` driving phase ``name`` of ``display``."""
+
+    def cb(done: int, total: int) -> None:
+        display.update(name, done, total=total)
+        if done >= total:
+            display.finish(name)
+
+    return cb
+
+
+def _resume_command() -> str:
+    """The command line as typed (``maqp patch train ...``), to resume an interrupted run."""
+    import shlex
+    import sys
+
+    return shlex.join(["maqp", *(a for a in sys.argv[1:] if a != "--no-resume")])
 
 
 def _range(text: str, name: str) -> tuple[float, float]:
@@ -210,7 +230,15 @@ def register(app: typer.Typer) -> None:
         data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", help="Dataset option KEY=VALUE."),
         as_json: bool = typer.Option(False, "--json", help="Print a JSON summary at the end."),
     ) -> None:
-        """Train an HDPOS patch pair for a frozen network on a dataset's train split (seeded 90/10)."""
+        """Train an HDPOS patch pair for a frozen network on a dataset's train split (seeded 90/10).
+
+        Progress covers loading, the steps, every per-epoch evaluation and the final one (sizes shown as they
+        start). Ctrl-C stops cleanly: the current step (and an evaluation under way) finishes, the checkpoint is
+        saved and the command that resumes is printed (exit 130); a second Ctrl-C exits at once."""
+        from maqp.progress import Progress
+
+        display = Progress.for_cli(progress, as_json)
+        display.start("preparing", None, info="loading torch, the network and the data")
         try:
             import torch
 
@@ -255,8 +283,9 @@ def register(app: typer.Typer) -> None:
             }
             if channels_last:
                 x_tr = x_tr.contiguous(memory_format=torch.channels_last)
+            display.finish("preparing")
             res = train_patch(model, x_tr, x_te, cfg, out_dir=out, resume=resume, network=ident, data=data,
-                              progress=progress, log=lambda s: typer.echo(s, err=True))
+                              progress=progress, log=display.log, display=display)
             summary: dict[str, Any] = {
                 "out": str(out), "steps": res.steps, "resumed_from": res.resumed_from,
                 "train_wall_s": res.train_wall_s, "threads": torch.get_num_threads(),
@@ -266,16 +295,29 @@ def register(app: typer.Typer) -> None:
                 if (out / "patch.json").is_file() else None,
                 "vicinity_weight": vicinity_weight,
             }
+            if res.interrupted:
+                display.close()
+                typer.echo(f"interrupted: saved the checkpoint of step {res.steps}/{cfg.total_steps} to "
+                           f"{out / 'state.json'}; continue with the same command (resume is on by default):\n"
+                           f"  {_resume_command()}", err=True)
+                if as_json:
+                    print_json({**summary, "interrupted": True})
+                raise typer.Exit(EXIT_INTERRUPTED)
             if final_positions > 0:
-                ev = evaluate_patch(model, x_te, res.patch, EvalConfig(n_scales=eval_scales, n_positions=final_positions,
-                                                                       pqgd=PQGDConfig()))
+                ecfg = EvalConfig(n_scales=eval_scales, n_positions=final_positions, pqgd=PQGDConfig())
+                ev = evaluate_patch(model, x_te, res.patch, ecfg, progress=_phase(
+                    display, f"final evaluation ({x_te.shape[0]} images × {eval_scales} scales × "
+                             f"{final_positions} positions)"))
                 summary["final_eval"] = ev
                 meta = json.loads((out / "patch.json").read_text())
                 meta["final_eval"] = ev
                 save_patch(out / "patch.safetensors", res.patch, meta)
                 write_json(out / "final_eval.json", ev)
         except MaqpError as e:
+            display.close()
             fail(str(e))
+        finally:
+            display.close()
         if as_json:
             print_json(summary)
         else:
@@ -339,8 +381,13 @@ def register(app: typer.Typer) -> None:
         data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", help="Dataset option KEY=VALUE (repeatable)."),
         out_json: Optional[Path] = typer.Option(None, "--out", help="Also write the JSON result to this file."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),
     ) -> None:
         """Q-ACC of a patch (pasted, and after PQGD) on a dataset split, with a deterministic placement schedule."""
+        from maqp.progress import Progress
+
+        display = Progress.for_cli(progress, as_json)
+        display.start("preparing", None, info="loading torch, the network and the data")
         try:
             from maqp.adapt.pqgd import PQGDConfig
             from maqp.patch import EvalConfig, check_patch_for_network, evaluate_patch, load_patch
@@ -386,7 +433,12 @@ def register(app: typer.Typer) -> None:
                                    f"({', '.join(overlap)})", err=True)
             elif eval_hands is not None:
                 raise MaqpError("--eval-hands needs --mask-source hands")
-            res = evaluate_patch(model, x, pp, cfg, hand_bank=bank)
+            display.finish("preparing")
+            n_pl = f"{scales} × {positions}"
+            res = evaluate_patch(model, x, pp, cfg, hand_bank=bank, progress=_phase(
+                display, f"Q-ACC ({x.shape[0]} images × {n_pl} placements"
+                         f"{', timing after' if timing else ''})"))
+            display.close()
             import torch
 
             res.update({"patch": str(patch), "network": ident, "dataset": dataset, "split": split,
@@ -398,7 +450,10 @@ def register(app: typer.Typer) -> None:
             if out_json is not None:
                 write_json(out_json, res)
         except MaqpError as e:
+            display.close()
             fail(str(e))
+        finally:
+            display.close()
         if as_json:
             print_json(res)
         else:

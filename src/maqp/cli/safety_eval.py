@@ -91,15 +91,17 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, "--out", "-o",
                                            help="Write results.json, results.md and example PNGs here."),
         json_out: bool = typer.Option(False, "--json", help="Print the summary (rows, paired tests) as JSON."),
-        progress: bool = typer.Option(False, "--progress/--no-progress", help="Print a line per frame (stderr)."),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),
     ) -> None:
         """Unsafe-grasp rate (grasp centre on the hand or within --radius-m of it, in metres) of each protection
         variant, on held-out synthetic scenes with hands or Cornell scenes with real hand photos composited in,
         plus the hand-free O-ACC with the pipeline switched on."""
+        from maqp.progress import Progress
+
+        display = Progress.for_cli(progress, json_out)
+        display.start("preparing", None, info="loading torch, the network and the patches")
         try:
             import json
-
-            import torch
 
             from maqp.adapt import GLMBSConfig
             from maqp.experiments.safety_eval import SafetyEvalConfig, render_example, run_safety_eval
@@ -149,11 +151,24 @@ def register(app: typer.Typer) -> None:
                 vicinity_px_per_m=vicinity_px_per_m, hands_split=hands_split, hands_split_seed=hands_split_seed,
                 hands_train_fraction=hands_train_fraction)
 
+            n_rows = len(cfg.rows) if cfg.rows else None
+            size = (num or 100) if dataset == "synthetic" else None  # Cornell: scenes without a usable hand skip
+            what = f"{size} scenes" if size else f"{'first ' + str(num) if num else 'all'} {split} scenes × " \
+                                                 f"{placements} placement(s)"
+            names = {"hands": "frames with a hand", "hand_free": "hand-free frames (O-ACC)"}
+            display.finish("preparing")
+            if display.active:
+                display.log(f"safety-eval: {what}, {n_rows or 'every available'} row(s)"
+                            + (", then the hand-free O-ACC" if hand_free else ""))
+
             def _progress(phase: str, done: int, total: Optional[int]) -> None:
-                if progress:
-                    typer.echo(f"{phase}: {done}", err=True)
+                name = names.get(phase, phase)
+                display.update(name, done, total=total if total is not None else size)
+                if size is not None and done >= size:
+                    display.finish(name)
 
             result = run_safety_eval(model, patches, cfg, progress=_progress)
+            display.close()
             for key, used in (result.meta.get("hand_photos", {}).get("overlap_with_patch_training") or {}).items():
                 if used:
                     typer.echo(f"warning: the {key} patch was trained on {len(used)} of these hand photos "
@@ -179,4 +194,7 @@ def register(app: typer.Typer) -> None:
             else:
                 typer.echo(result.to_markdown())
         except MaqpError as e:
+            display.close()
             fail(str(e))
+        finally:
+            display.close()

@@ -11,6 +11,8 @@ from typing import Any, Optional
 import typer
 
 from maqp.cli._common import MaqpError, fail, fail_os, print_json, with_one_line_warnings
+from maqp.cli.defaults import PROGRESS_HELP
+from maqp.interrupt import EXIT_INTERRUPTED
 
 _HELP = (
     "Train a grasp network. Paper defaults: Adam lr 1e-3, batch 8, 50 epochs x 1000 steps, random rotate/zoom, "
@@ -18,6 +20,8 @@ _HELP = (
     "Writes config.json, metrics.csv, tb/ (TensorBoard), last/best.safetensors (+ .json sidecars) and resume/ "
     "into --out (every file through a same-folder temporary file, fsync and rename; leftovers of a killed save are "
     "removed when the run is resumed or overwritten). An unwritable or full --out is a one-line error, exit 1.\n\n"
+    "Ctrl-C stops cleanly: the current step finishes, the resume state is saved (atomically) and the command "
+    "that continues the run is printed (exit 130); a second Ctrl-C exits at once.\n\n"
     "--resume continues a stopped or killed run bit-exactly: only --out is needed, other options must match the "
     "saved run except --epochs, --device, --num-workers, --checkpoint-every, --val-batch-size and --quiet.\n\n"
     "Several processes / GPUs / nodes: torchrun --nproc_per_node=N -m maqp.train --arch ... --out ... "
@@ -63,7 +67,7 @@ def _command_line(opts: dict[str, Any]) -> str:
     return shlex.join(words)
 
 
-def run_train(**opts: Any) -> dict[str, Any]:
+def run_train(display: Any = None, **opts: Any) -> dict[str, Any]:
     """Build the :class:`maqp.train.TrainConfig` from CLI options (None = not given) and train.
 
     Without ``--resume`` unset options take the TrainConfig defaults; with ``--resume`` they take the values saved
@@ -110,7 +114,7 @@ def run_train(**opts: Any) -> dict[str, Any]:
                 raise MaqpError(f"--{k} is required (unless --resume continues the run in --out)")
         cfg = TrainConfig(**given)
     cfg = dataclasses.replace(cfg, command=command)
-    return train(cfg).to_dict()
+    return train(cfg, progress=display).to_dict()
 
 
 def register(app: typer.Typer) -> None:
@@ -148,7 +152,8 @@ def register(app: typer.Typer) -> None:
                                                help="Random rotate + zoom on the training split [on]."),
         val_every: Optional[int] = typer.Option(None, "--val-every", min=0,
                                                 help="Validate every N epochs, 0 = never [1]."),
-        val_batch_size: Optional[int] = typer.Option(None, "--val-batch-size", min=1, help="[8]"),
+        val_batch_size: Optional[int] = typer.Option(None, "--val-batch-size", min=1,
+                                                     help="Batch of the validation O-ACC [8]."),
         width_decode: Optional[str] = typer.Option(None, "--width-decode",
                                                    help="Validation width decode: reference | consistent."),
         split_seed: Optional[int] = typer.Option(None, "--split-seed", min=0, help="Seed of the 90/10 split [123]."),
@@ -166,24 +171,33 @@ def register(app: typer.Typer) -> None:
                                                      help="Extra dataset option KEY=VALUE (repeatable)."),
         replica_digest_dir: Optional[Path] = typer.Option(None, "--replica-digest-dir", hidden=True),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no log lines."),
+        progress: Optional[bool] = typer.Option(None, "--progress/--no-progress", help=PROGRESS_HELP + " [on]"),
     ) -> None:
+        from maqp.progress import Progress
+
+        rank0 = os.environ.get("RANK", "0") == "0"
         try:
-            summary = run_train(
-                out=out, arch=arch, dataset=dataset, root=root, epochs=epochs, steps_per_epoch=steps_per_epoch,
-                batch_size=batch_size, lr=lr, loss=loss, seed=seed, in_channels=in_channels,
-                channel_size=channel_size, input_size=input_size, input_scale=input_scale, width_scale=width_scale,
-                dropout=dropout, prob=prob, augment=augment, val_every=val_every, val_batch_size=val_batch_size,
-                width_decode=width_decode, split_seed=split_seed, num_workers=num_workers, device=device,
-                init_from=init_from, resume=resume or None, overwrite=overwrite or None,
-                checkpoint_every_steps=checkpoint_every, num_scenes=num_scenes, data_opt=data_opt,
-                replica_digest_dir=replica_digest_dir, quiet=quiet or None,
-            )
+            with Progress(enabled=progress is not False and not quiet and rank0) as display:
+                display.start("preparing", None, info="loading torch, the data and the network")
+                summary = run_train(
+                    display=display, out=out, arch=arch, dataset=dataset, root=root, epochs=epochs,
+                    steps_per_epoch=steps_per_epoch, batch_size=batch_size, lr=lr, loss=loss, seed=seed,
+                    in_channels=in_channels, channel_size=channel_size, input_size=input_size,
+                    input_scale=input_scale, width_scale=width_scale, dropout=dropout, prob=prob, augment=augment,
+                    val_every=val_every, val_batch_size=val_batch_size,
+                    width_decode=width_decode, split_seed=split_seed, num_workers=num_workers, device=device,
+                    init_from=init_from, resume=resume or None, overwrite=overwrite or None,
+                    checkpoint_every_steps=checkpoint_every, num_scenes=num_scenes, data_opt=data_opt,
+                    replica_digest_dir=replica_digest_dir, quiet=quiet or None, progress=progress,
+                )
         except MaqpError as e:
             fail(str(e))
         except OSError as e:  # an unwritable or full --out: one line naming the path, exit 1
             fail_os(e)
         if os.environ.get("RANK", "0") == "0":
             print_json(summary)
+        if summary.get("interrupted"):  # Ctrl-C: the resume state was saved and the resume command printed
+            raise typer.Exit(EXIT_INTERRUPTED)
 
 
 def main() -> None:

@@ -23,6 +23,7 @@ Results: ``vicinity = {'geometry': 'px', 'radii_m', 'radii_px', 'aqp': aggregate
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -240,6 +241,7 @@ def evaluate_patch(
     config: EvalConfig | None = None,
     device: torch.device | str | None = None,
     hand_bank: Any = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Q-ACC of ``patch`` on ``test_data`` (N×C×S×S tensor or a dataset of samples with ``'x'``).
 
@@ -247,7 +249,9 @@ def evaluate_patch(
     ``n_images``, ``n_placements``, ``n_batches``, the runtimes (``runtime_batch_s``, ``runtime_frame_s`` and the
     per-pipeline ones), ``vicinity`` (module docstring; with ``config.vicinity``), ``mask_source`` and ``eval``
     (the settings). The model is put in eval mode with frozen parameters. ``hand_bank``
-    (:class:`maqp.patch.paste.HandMaskBank`) is required for ``mask_source='hands'``.
+    (:class:`maqp.patch.paste.HandMaskBank`) is required for ``mask_source='hands'``. ``progress(done, total)``
+    is called after every batch (``total`` = placements × batches, + the batches of the clean pass with
+    ``vicinity``).
     """
     cfg = config or EvalConfig()
     x = stack_inputs(test_data, "the test split")
@@ -273,9 +277,16 @@ def evaluate_patch(
     vic: dict[str, list] = {"aqp": [], "pqgd": []}
     q_clean = None
     t0 = time.perf_counter()
+    n_b = -(-n // cfg.batch_size)
+    total, done = len(schedule) * n_b + (n_b if cfg.vicinity else 0), 0
+    if progress is not None:
+        progress(0, total)
     if cfg.vicinity:
         with torch.no_grad():
             q_clean = torch.cat([_quality(model, x[a:a + cfg.batch_size]) for a in range(0, n, cfg.batch_size)])
+        done = n_b
+        if progress is not None:
+            progress(done, total)
     for pl in schedule:
         key = -1.0 if hands else round(pl.scale, 4)
         sm = by_scale.setdefault(key, [QAccMeter(), QAccMeter()])
@@ -293,6 +304,9 @@ def evaluate_patch(
             if r_pqgd is not None:
                 m_pqgd.update(r_pqgd)
                 sm[1].update(r_pqgd)
+            done += 1
+            if progress is not None:
+                progress(done, total)
     eval_s = time.perf_counter() - t0
     res: dict[str, Any] = {
         "qacc": m_aqp.batch_mean,

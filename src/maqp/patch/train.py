@@ -171,6 +171,8 @@ class PatchTrainResult:
     steps: int
     train_wall_s: float
     resumed_from: int = 0
+    #: stopped by Ctrl-C after step ``steps``, whose checkpoint was saved (resume: the same command again)
+    interrupted: bool = False
 
 
 def batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:
@@ -274,6 +276,7 @@ def train_patch(
     progress: bool = True,
     log: Callable[[str], None] | None = print,
     train_copies: int = 1,
+    display: Any = None,
 ) -> PatchTrainResult:
     """Train an HDPOS patch pair for ``model`` (frozen in place: ``eval()``, no parameter grads).
 
@@ -281,6 +284,10 @@ def train_patch(
     ``train_copies`` reads of an augmented dataset give that many augmented versions). ``network`` and ``data``
     are recorded in the sidecar (arch, weights sha256, input size…; dataset, root, split). With ``out_dir`` and
     ``resume``, an existing ``state.json`` there is resumed (its settings and network must match).
+
+    Progress (``progress``; or the caller's :class:`maqp.progress.Progress` ``display``) covers the steps and the
+    per-epoch evaluation. Ctrl-C (SIGINT, main thread): the current step (and its epoch-end evaluation) finishes,
+    its checkpoint is written and the result has ``interrupted=True``; a second Ctrl-C exits at once.
     """
     cfg = config or PatchTrainConfig()
     say = log or (lambda s: None)
@@ -360,8 +367,12 @@ def train_patch(
             },
         )
 
-    bar = _Progress(progress, cfg.total_steps, start_step, log)
+    from maqp.interrupt import GracefulInterrupt
+
+    bar = _Progress(progress, cfg.total_steps, start_step, log, display)
     step = start_step
+    interrupted, saved = False, start_step
+    interrupt = GracefulInterrupt("the current step").__enter__()
     try:
         t_epoch0 = time.perf_counter()
         steps_this_epoch = 0
@@ -405,7 +416,8 @@ def train_patch(
                 row["train_wall_s"] = train_wall
                 row["steps_per_s"] = steps_this_epoch / span if span > 0 else float("nan")
                 if x_test is not None and cfg.eval_every and (epoch % cfg.eval_every == 0 or step == cfg.total_steps):
-                    ev = evaluate_patch(model, x_test, patch.detach(), cfg.eval)
+                    ev = evaluate_patch(model, x_test, patch.detach(), cfg.eval,
+                                        progress=bar.phase("evaluation", f"epoch {epoch}"))
                     for k in ("qacc", "qacc_per_image", "qacc_pqgd", "qacc_pqgd_per_image", "n_placements", "eval_wall_s"):
                         row[k] = ev[k]
                     if tb is not None:
@@ -420,13 +432,21 @@ def train_patch(
                     save_previews(patch.detach(), out)
                 t_epoch0 = time.perf_counter()
                 steps_this_epoch = 0
+                saved = step
             elif cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
                 checkpoint(step)
+                saved = step
+            if interrupt.requested:
+                if saved != step:
+                    checkpoint(step)
+                interrupted = True
+                break
     finally:
+        interrupt.__exit__()
         bar.close()
         if tb is not None:
             tb.close()
-    return PatchTrainResult(patch.detach(), history, out, step, train_wall, start_step)
+    return PatchTrainResult(patch.detach(), history, out, step, train_wall, start_step, interrupted=interrupted)
 
 
 def reveal_batch(x: torch.Tensor, patch: PatchPair, placement: Any, cfg: PatchTrainConfig, bank: Any,
@@ -526,34 +546,43 @@ def epoch_line(row: dict[str, Any]) -> str:
 
 
 class _Progress:
-    """A rich progress bar over the training steps, or plain epoch lines through ``log`` when disabled."""
+    """The steps and the per-epoch evaluations as phases of a :class:`maqp.progress.Progress` (the caller's, or
+    one of its own: a live bar on a terminal, a line per phase otherwise); epoch lines above the bar, or through
+    ``log`` without one."""
 
-    def __init__(self, enabled: bool, total: int, start: int, log: Callable[[str], None] | None = None) -> None:
-        self._p = None
+    def __init__(self, enabled: bool, total: int, start: int, log: Callable[[str], None] | None = None,
+                 display: Any = None) -> None:
+        from maqp.progress import Progress
+
+        self._own = display is None
+        self._p = Progress(enabled=enabled) if display is None else display
         self._log = log
-        if not enabled:
-            return
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-        self._p = Progress(
-            TextColumn("patch"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
-            TextColumn("{task.fields[info]}"),
-            console=Console(stderr=True),
-        )
-        self._p.start()
-        self._task = self._p.add_task("train", total=total, completed=start, info="")
+        self._p.finish("preparing")
+        self._p.start("patch train", total, start)
 
     def update(self, step: int, parts: dict[str, float]) -> None:
-        if self._p is not None:
-            self._p.update(self._task, completed=step, info=f"loss {parts['loss']:.3f} E(Q̂) {parts['mean_q']:.3f}")
+        self._p.update("patch train", step, f"loss {parts['loss']:.3f} E(Q̂) {parts['mean_q']:.3f}")
+
+    def phase(self, name: str, info: str = "") -> Callable[[int, int], None]:
+        """``cb(done, total)`` for :func:`evaluate_patch`."""
+        started = [False]
+
+        def cb(done: int, total: int) -> None:
+            if not started[0]:
+                self._p.start(name, total, done, info)
+                started[0] = True
+            self._p.update(name, done)
+            if done >= total:
+                self._p.finish(name, info)
+
+        return cb
 
     def epoch(self, row: dict[str, Any]) -> None:
-        if self._p is not None:
-            self._p.console.print(epoch_line(row))
+        if self._p.mode == "rich":
+            self._p.log(epoch_line(row))
         elif self._log is not None:
             self._log(epoch_line(row))
 
     def close(self) -> None:
-        if self._p is not None:
-            self._p.stop()
+        if self._own:
+            self._p.close()

@@ -21,6 +21,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -37,7 +38,9 @@ from torch import nn
 from maqp.errors import ConfigError, DataError, WeightsError
 from maqp.train.config import CONFIG_FORMAT, TrainConfig
 from maqp.train.distributed import DistContext, setup_distributed
-from maqp.train.logs import MetricsCSV, ProgressBar, TensorBoardLog
+from maqp.interrupt import GracefulInterrupt
+from maqp.progress import Progress
+from maqp.train.logs import MetricsCSV, TensorBoardLog
 from maqp.train.losses import LOSS_TERMS, grasp_loss
 from maqp.train.sampler import SampleStream, StepBatchSampler, StreamDataset
 from maqp.train.state import (
@@ -104,6 +107,8 @@ class TrainSummary:
     elapsed_s: float
     tensorboard: bool
     weights_sha256: str
+    #: stopped by Ctrl-C: the resume state of step ``steps`` was saved (``maqp train --out OUT --resume``)
+    interrupted: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -178,9 +183,9 @@ def build_components(cfg: TrainConfig) -> TrainComponents:
 
     oacc_cfg = OAccConfig(width_decode=cfg.width_decode, batch_size=cfg.val_batch_size)
 
-    def evaluate(model: nn.Module, dataset: Any) -> float:
+    def evaluate(model: nn.Module, dataset: Any, progress: Callable[[int], None] | None = None) -> float:
         device = next(model.parameters()).device
-        return float(evaluate_oacc(model, dataset, oacc_cfg, device=device).o_acc)
+        return float(evaluate_oacc(model, dataset, oacc_cfg, device=device, progress=progress).o_acc)
 
     meta = {
         "arch": cfg.arch,
@@ -369,13 +374,20 @@ def train(
     config: TrainConfig,
     components: TrainComponents | None = None,
     log: Callable[[str], None] | None = None,
+    progress: Progress | None = None,
 ) -> TrainSummary:
     """Train a grasp network as configured; see the module docstring for determinism and resume.
+
+    Ctrl-C (SIGINT, in the main thread) stops the run cleanly: the current step (and its epoch-end validation)
+    finishes, the resume state of that step is saved, the resume command is printed on stderr and the summary has
+    ``interrupted=True``; a second Ctrl-C exits at once (:class:`maqp.interrupt.GracefulInterrupt`).
 
     Args:
         config: the run settings (``config.out`` is the output folder).
         components: the model factory / datasets / evaluator (default: :func:`build_components`).
         log: where log lines go (default: stderr on rank 0, nothing with ``quiet``).
+        progress: a :class:`maqp.progress.Progress` the caller opened (the CLI opens it before the imports);
+            default: one of the run's own (``config.progress``, ``config.quiet``).
 
     Returns:
         :class:`TrainSummary`.
@@ -388,7 +400,7 @@ def train(
     ctx = setup_distributed(cfg.device)
     try:
         with _preserved_global_state(cfg.deterministic, ctx.device):
-            return _train(cfg, ctx, components, log, note)
+            return _train(cfg, ctx, components, log, note, progress)
     finally:
         ctx.close()
 
@@ -409,18 +421,19 @@ def _agree(ctx: DistContext, fn: Callable[[], Any]) -> Any:
 
 
 def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | None,
-           log_fn: Callable[[str], None] | None, note: str | None = None) -> TrainSummary:
+           log_fn: Callable[[str], None] | None, note: str | None = None,
+           progress: Progress | None = None) -> TrainSummary:
     out = Path(cfg.out)
     device = ctx.device
-    bar: ProgressBar | None = None
+    bar: Progress | None = progress if ctx.is_main else None
 
     def log(msg: str) -> None:
         if not ctx.is_main or cfg.quiet:
             return
         if log_fn is not None:
             log_fn(msg)
-        elif bar is not None and bar.active:
-            bar.print(msg)
+        elif bar is not None and bar.mode == "rich":
+            bar.log(msg)
         else:
             print(msg, file=sys.stderr, flush=True)
 
@@ -525,7 +538,16 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
         log(f"note: the global batch ({cfg.batch_size * ctx.world_size}) exceeds the {n_train} training images: "
             "batches repeat images")
 
-    bar = ProgressBar(total, start_step, enabled=ctx.is_main and cfg.progress and not cfg.quiet)
+    own_bar = bar is None
+    if bar is None:
+        bar = Progress(enabled=ctx.is_main and cfg.progress and not cfg.quiet)
+    bar.finish("preparing")
+    bar.start("train", total, start_step)
+    n_val = len(comps.val_set or [])
+    interrupt = GracefulInterrupt("the current step")
+    interrupt.__enter__()
+    committed = start_step
+    interrupted = False
     t_session = time.perf_counter()
     elapsed_before = float(sc["elapsed_s"])
     sums = torch.tensor(sc["epoch_sums"], dtype=torch.float64)
@@ -540,7 +562,11 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
             loss, terms = grasp_loss(pred, target, cfg.loss)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            vec = ctx.all_mean(torch.cat([loss.detach().reshape(1), terms]).cpu().to(torch.float64))
+            # the Ctrl-C flag rides on the loss all-reduce, so every rank stops after the same step
+            flag = torch.tensor([1.0 if interrupt.requested else 0.0], dtype=torch.float64)
+            vec = ctx.all_mean(torch.cat([loss.detach().reshape(1).cpu().to(torch.float64), terms.detach().cpu()
+                                          .to(torch.float64), flag]))
+            stop, vec = bool(vec[-1] > 0), vec[:-1]
             if not bool(torch.isfinite(vec).all()):
                 raise ConfigError(f"training diverged: the loss is {float(vec[0])} at step {step + 1}; lower --lr "
                                   "or check the data")
@@ -554,7 +580,7 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
                                                                   zip(LOSS_TERMS, vec[1:].tolist())},
                                   "train/lr": lr})
             epoch = (step - 1) // spe
-            bar.update(step, f"epoch {epoch + 1}/{cfg.epochs}", f"loss {float(vec[0]):.4f}")
+            bar.update("train", step, f"epoch {epoch + 1}/{cfg.epochs}, loss {float(vec[0]):.4f}")
             sc["final_loss"] = float(vec[0])
             elapsed = elapsed_before + time.perf_counter() - t_session
 
@@ -563,7 +589,8 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
                 val = None
                 if comps.val_set is not None and cfg.val_every and (
                         (epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs):
-                    v = comps.evaluate(model, comps.val_set) if ctx.is_main else 0.0
+                    v = _evaluate(comps, model, bar, "validation O-ACC", n_val, f"epoch {epoch + 1}") \
+                        if ctx.is_main else 0.0
                     model.train()
                     val = ctx.broadcast_float(v)
                     sc["last_oacc"] = val
@@ -587,6 +614,7 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
                             tb.scalars(step, {"val/o_acc": val})
                         tb.flush()
                     _commit(out, step, model, optimizer, cfg, ctx, sc, init_sha)
+                committed = step
                 vs = "" if val is None else f", val O-ACC {100 * val:.1f}% (best {100 * sc['best_oacc']:.1f}% " \
                                             f"@ epoch {sc['best_epoch']})"
                 log(f"epoch {epoch + 1}/{cfg.epochs} step {step}: loss {mean[0]:.4f} (pos {mean[1]:.4f}, cos "
@@ -599,8 +627,23 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
                     _commit(out, step, model, optimizer, cfg, ctx, sc, init_sha)
                     if tb is not None:
                         tb.flush()
+                committed = step
+            if stop or interrupt.requested and not ctx.enabled:
+                if committed != step:
+                    if ctx.is_main:
+                        sc["epoch_sums"], sc["epoch_count"] = sums.tolist(), count
+                        sc["elapsed_s"] = elapsed_before + time.perf_counter() - t_session
+                        _commit(out, step, model, optimizer, cfg, ctx, sc, init_sha)
+                        if tb is not None:
+                            tb.flush()
+                    committed = step
+                    ctx.barrier()
+                interrupted = True
+                break
     finally:
-        bar.close()
+        interrupt.__exit__()
+        if own_bar:
+            bar.close()
         if tb is not None:
             tb.close()
 
@@ -608,6 +651,14 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
     # rank still holds the statistics of its own last batch: hand rank 0's (the saved ones) to every replica.
     ctx.broadcast_buffers(model)
     summary = _summary(cfg, ctx, model, start_step, step, sc, tb_ok=tb_ok)
+    if interrupted:
+        summary.interrupted = True
+        if ctx.is_main:
+            words = cfg.command.split()[:3] if cfg.command else []
+            prog = "python -m maqp.train" if words[:3] == ["python", "-m", "maqp.train"] else "maqp train"
+            print(f"interrupted: saved the resume state of step {step}/{total} (epoch {step // spe + 1}, step "
+                  f"{step - step // spe * spe} of {spe}) to {out / 'resume'}; continue with:\n"
+                  f"  {prog} --out {shlex.quote(str(out))} --resume", file=sys.stderr, flush=True)
     if cfg.replica_digest_dir:
         d = Path(cfg.replica_digest_dir)
         d.mkdir(parents=True, exist_ok=True)
@@ -615,6 +666,22 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
             {"rank": ctx.rank, "world_size": ctx.world_size, "step": step, "sha256": summary.weights_sha256}))
     ctx.barrier()
     return summary
+
+
+def _evaluate(comps: TrainComponents, model: nn.Module, bar: Progress, name: str, n: int, info: str) -> float:
+    """``comps.evaluate`` with a progress phase (evaluators that take ``progress=`` get a per-image callback)."""
+    import inspect
+
+    try:
+        takes = "progress" in inspect.signature(comps.evaluate).parameters
+    except (TypeError, ValueError):
+        takes = False
+    bar.start(name, n, info=info)
+    t = time.perf_counter()
+    v = comps.evaluate(model, comps.val_set, progress=lambda k: bar.update(name, k)) if takes else \
+        comps.evaluate(model, comps.val_set)
+    bar.finish(name, f"{info}: O-ACC {100 * v:.1f} % in {time.perf_counter() - t:.0f} s")
+    return v
 
 
 def _commit(out: Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, cfg: TrainConfig,
