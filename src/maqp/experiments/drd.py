@@ -123,7 +123,7 @@ class DRDConfig:
         latency_ms: perception latency modelled in the control loop (the controller acts on frames this old, the
             previous command running meanwhile; ``ControllerConfig.latency_s``): a number (ms), per row
             (``{'zero': 250, 'maqp': 600}`` or ``'zero=250,maqp=600'``), ``'auto'`` (measured
-            per row before its trials: the least-disturbed time of the row's pipeline — forward, zeroing, patch, GLMBS — on a
+            per row before its trials: the CPU time of the row's pipeline — forward, zeroing, patch, GLMBS — on a
             wrist frame with a hand-sized mask, :func:`measure_latency_ms`), or None / 0 (off, the maqp ≤ 0.5
             harness).
         oracle_radius_m: the ``oracle`` row zeroes the hand and every object within this distance of it (3-D,
@@ -646,10 +646,12 @@ def oracle_mask_fn(robot: Any, radius_m: float) -> Callable[..., np.ndarray]:
 
 
 def measure_latency_ms(model: Any, patch: Any, protections: Any, cfg: DRDConfig, rounds: int = 10) -> dict[str, float]:
-    """The perception latency of DRD rows on this machine (ms per row): the *minimum* wall time of each row's
-    safe-grasp pipeline (forward, zeroing, patch, GLMBS — what runs per frame; rendering excluded) over ``rounds``
-    runs after one warm-up, the rows interleaved round by round (so every row sees the same load; the minimum: on a
-    shared machine it is the run least slowed by other jobs). The frame: the start frame of the first scene's
+    """The perception latency of DRD rows on this CPU (ms per row): the minimum over ``rounds`` runs (after one
+    warm-up, the rows interleaved round by round) of the **CPU time** this process spends in each row's safe-grasp
+    pipeline (forward, zeroing, patch, GLMBS — what runs per frame; rendering excluded). CPU time, not wall time:
+    on a shared, loaded machine the wall time measures the other jobs; with one torch thread
+    (``torch.set_num_threads(1)``, ``maqp drd --threads 1``) the CPU time is the latency on a free core of this
+    CPU (with more threads it sums them and over-states the latency). The frame: the start frame of the first scene's
     trial 0 with a hand-sized disc (radius 1/8 of the frame height, left of the image centre, inside the network's
     crop) as the segmentation."""
     from maqp.safety.pipeline import SafeGraspConfig, SafeGraspPipeline
@@ -678,9 +680,9 @@ def measure_latency_ms(model: Any, patch: Any, protections: Any, cfg: DRDConfig,
     times: dict[str, list[float]] = {p: [] for p in prots}
     for _ in range(max(int(rounds), 1)):
         for p in prots:
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             pipes[p](frame.rgb, frame.depth, frame.intrinsics)
-            times[p].append(1000.0 * (time.perf_counter() - t0))
+            times[p].append(1000.0 * (time.process_time() - t0))
     return {p: round(float(np.min(v)), 1) for p, v in times.items()}
 
 
