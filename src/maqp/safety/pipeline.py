@@ -44,6 +44,8 @@ A result carries a grasp only when its ``status`` is ``'ok'``. The statuses:
 ``hand_covers_frame``         the dilated hand covers (``max_hand_fraction`` of) the whole crop: nowhere is safe
 ``segmentation_failed: MSG``  the segmenter raised, or returned garbage (wrong shape/type, NaN, non-binary values)
 ``segmentation_timeout``      the segmenter returned after ``segmentation_deadline_s`` (the late mask is discarded)
+``low_mask_confidence``       the segmenter's confidence in its mask (:meth:`HandSegmenter.segment_result`) is below
+                              ``min_mask_confidence``: the mask is not trusted to protect (``flags['mask_confidence']``)
 ``invalid_frame: MSG``        rgb/depth of the wrong type or shape, of different sizes, too small for the crop, or
                               without any valid depth reading
 ``invalid_network_output``    ``invalid_network_output: ...``: the (protected) prediction holds NaN/inf
@@ -177,6 +179,10 @@ class SafeGraspConfig:
             ``width_scale_train``), spec §2.5.
         segmentation_deadline_s: a mask that arrives later than this (seconds) is discarded → no grasp,
             ``'segmentation_timeout'``. None = no deadline.
+        min_mask_confidence: a mask whose segmenter reports a confidence below this (``fused``/``default``:
+            :mod:`maqp.safety.segmentation.fused`) is not used → no grasp, ``'low_mask_confidence'`` (fail closed).
+            Segmenters without a confidence (``mask``, ``classical``, ``onnx``, callables) are not affected.
+            0 = off. Not applied with ``protection='none'``.
         inpaint_depth: fill depth holes of the crop before normalising (the dataset pipeline does); off = holes stay 0.
         rgb_norm: ``'zero_center'`` (every reference loader and pretrained file) or ``'unit'``.
         max_hand_fraction: when the dilated hand covers at least this fraction of the crop → ``'hand_covers_frame'``.
@@ -205,6 +211,7 @@ class SafeGraspConfig:
     postprocess: PostProcessConfig = field(default_factory=PostProcessConfig)
     width_decode: str = "reference"
     segmentation_deadline_s: float | None = None
+    min_mask_confidence: float = 0.3
     inpaint_depth: bool = True
     rgb_norm: str = "zero_center"
     max_hand_fraction: float = 1.0
@@ -217,6 +224,8 @@ class SafeGraspConfig:
     def __post_init__(self) -> None:
         if self.protection not in PROTECTIONS:
             raise ConfigError(f"SafeGraspConfig.protection={self.protection!r} is not one of {', '.join(PROTECTIONS)}")
+        if not (0.0 <= float(self.min_mask_confidence) <= 1.0):
+            raise ConfigError(f"SafeGraspConfig.min_mask_confidence must lie in [0, 1], got {self.min_mask_confidence}")
         if self.crop not in CROPS:
             raise ConfigError(f"SafeGraspConfig.crop={self.crop!r} is not one of {', '.join(CROPS)}")
         if not isinstance(self.glmbs, GLMBSConfig):
@@ -626,15 +635,17 @@ class SafeGraspPipeline:
             out = (out["pos"], out["cos"], out["sin"], out["width"])
         return tuple(o.float() for o in out)
 
-    def _segment(self, rgb: np.ndarray, depth: np.ndarray, key: str | int | None) -> Any:
+    def _segment(self, rgb: np.ndarray, depth: np.ndarray, key: str | int | None) -> tuple[Any, float | None]:
+        """``(raw mask, the segmenter's confidence or None)``."""
         from maqp.safety.segmentation import HandSegmenter
 
         seg = self.segmenter
         if isinstance(seg, HandSegmenter):
-            return seg.segment(rgb, depth, key=key)
+            r = seg.segment_result(rgb, depth, key=key)
+            return r.mask, r.confidence
         if hasattr(seg, "segment"):
-            return seg.segment(rgb, depth)
-        return seg(rgb, depth)
+            return seg.segment(rgb, depth), None
+        return seg(rgb, depth), None
 
     # ------------------------------------------------------------------------------------------------ call
     def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics | None = None, *,
@@ -723,8 +734,9 @@ class SafeGraspPipeline:
             t = time.perf_counter()
             seg_error: str | None = None
             raw: Any = None
+            conf: float | None = None
             try:
-                raw = self._segment(rgb, d, key)
+                raw, conf = self._segment(rgb, d, key)
             except Exception as e:  # SegmentationError, or anything a foreign segmenter raises
                 seg_error = f"{type(e).__name__}: {e}" if not str(e).startswith(type(e).__name__) else str(e)
             dt = time.perf_counter() - t
@@ -738,6 +750,13 @@ class SafeGraspPipeline:
                     hand = validate_hand_mask(raw, (h, w))
                 except DataError as e:
                     seg_error = str(e)
+            if conf is not None:
+                flags["mask_confidence"] = float(conf)
+            if (seg_error is None and conf is not None and cfg.protection != "none"
+                    and float(conf) < cfg.min_mask_confidence):
+                res.hand_mask = hand
+                res.fail("low_mask_confidence")
+                return
             if seg_error is not None:
                 if cfg.protection != "none":
                     res.fail("segmentation_timeout" if seg_error == "timeout" else f"segmentation_failed: {seg_error}")

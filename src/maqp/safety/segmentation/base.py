@@ -47,6 +47,7 @@ __all__ = [
     "open_disk",
     "disk",
     "mask_iou",
+    "SegmentationResult",
 ]
 
 
@@ -374,6 +375,23 @@ def validate_frame(rgb: Any, depth: Any = None, name: str = "segment") -> None:
 # ---------------------------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class SegmentationResult:
+    """One frame's segmentation with the backend's trust in it.
+
+    Attributes:
+        mask: ``bool`` ``H×W`` (after the shared post-processing), True = hand.
+        confidence: the backend's confidence in ``mask`` as a whole, in ``[0, 1]``, or None when the backend has no
+            such measure (``classical``, ``mask``, ``none``, ``onnx``). A safe-grasp pipeline fails closed
+            (``low_mask_confidence``) below its ``min_mask_confidence``.
+        info: backend diagnostics (JSON-serialisable scalars and short lists), e.g. which seeds were used.
+    """
+
+    mask: np.ndarray
+    confidence: float | None = None
+    info: dict[str, Any] | None = None
+
+
 class HandSegmenter(abc.ABC):
     """A hand segmenter: ``segment(rgb, depth=None) -> bool H×W`` at frame resolution.
 
@@ -404,8 +422,16 @@ class HandSegmenter(abc.ABC):
             ``h×w`` bool mask, integer labels, or float probabilities in ``[0, 1]``, any resolution.
         """
 
+    def _predict_with_confidence(self, rgb: np.ndarray, depth: np.ndarray | None, key: str | int | None
+                                 ) -> tuple[np.ndarray, float | None, dict[str, Any]]:
+        """``(raw, confidence or None, info)``; backends with a confidence measure override this."""
+        return self._predict(rgb, depth, key), None, {}
+
+    def reset(self) -> None:
+        """Forget any state carried between frames (temporal tracking); call it between unrelated images."""
+
     def segment(self, rgb: np.ndarray, depth: np.ndarray | None = None, *, key: str | int | None = None) -> np.ndarray:
-        """Segment the hand(s) in one frame.
+        """Segment the hand(s) in one frame (:meth:`segment_result` without the confidence).
 
         Args:
             rgb: uint8 ``H×W×3`` colour frame.
@@ -416,16 +442,30 @@ class HandSegmenter(abc.ABC):
         Raises:
             SegmentationError: bad input, a backend failure, or garbage output. Never returns a silently wrong mask.
         """
+        return self.segment_result(rgb, depth, key=key).mask
+
+    def segment_result(self, rgb: np.ndarray, depth: np.ndarray | None = None, *,
+                       key: str | int | None = None) -> SegmentationResult:
+        """Segment the hand(s) in one frame and say how far the mask can be trusted.
+
+        Same arguments, checks and errors as :meth:`segment`. Returns:
+            :class:`SegmentationResult` (mask at frame resolution, confidence in ``[0, 1]`` or None, info).
+        """
         validate_frame(rgb, depth, name=self.name)
         if depth is not None and depth.dtype != np.float32:
             depth = depth.astype(np.float32)
         try:
-            raw = self._predict(rgb, depth, key)
+            raw, conf, info = self._predict_with_confidence(rgb, depth, key)
         except SegmentationError:
             raise
         except Exception as e:  # a backend crash is a segmentation failure (fail closed), with the cause attached
             raise SegmentationError(f"{self.name}: backend raised {type(e).__name__}: {e}") from e
-        return self.postprocess.apply(raw, rgb.shape[:2], backend=self.name)
+        if conf is not None:
+            conf = float(conf)
+            if not np.isfinite(conf) or not (0.0 <= conf <= 1.0):
+                raise SegmentationError(f"{self.name}: backend confidence {conf!r} is not in [0, 1]")
+        mask = self.postprocess.apply(raw, rgb.shape[:2], backend=self.name)
+        return SegmentationResult(mask=mask, confidence=conf, info=dict(info or {}))
 
     __call__ = segment
 

@@ -82,17 +82,28 @@ class MediapipeSegmenter(HandSegmenter):
 
     def detect_landmarks(self, rgb: np.ndarray) -> np.ndarray:
         """Landmarks of the detected hands: ``(K, 21, 2)`` float64 pixel positions in (row, col) order."""
+        return self.detect(rgb)[0]
+
+    def detect(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(landmarks (K, 21, 2) float64 (row, col) pixels, scores (K,) float64)``: MediaPipe's handedness score
+        of each hand (its confidence that the detection is a hand), 1.0 where it reports none."""
         if self._hands is None:
             raise SegmentationConfigError("mediapipe: segmenter was closed")
         H, W = rgb.shape[:2]
         result = self._hands.process(np.ascontiguousarray(rgb))
         found = getattr(result, "multi_hand_landmarks", None) or []
+        handed = getattr(result, "multi_handedness", None) or []
         out = np.zeros((len(found), NUM_LANDMARKS, 2), dtype=np.float64)
+        scores = np.ones(len(found), dtype=np.float64)
         for k, hand in enumerate(found):
             xy = np.array([(p.x, p.y) for p in hand.landmark], dtype=np.float64)  # normalised (x=col, y=row)
             out[k, :, 0] = xy[:, 1] * H
             out[k, :, 1] = xy[:, 0] * W
-        return out
+            try:
+                scores[k] = float(handed[k].classification[0].score)
+            except (IndexError, AttributeError):
+                pass
+        return out, scores
 
     def _predict(self, rgb: np.ndarray, depth: np.ndarray | None, key: str | int | None) -> np.ndarray:
         return landmarks_to_mask(self.detect_landmarks(rgb), rgb.shape[:2], self.shape)
