@@ -46,6 +46,12 @@ def register(app: typer.Typer) -> None:
         zoo: bool = typer.Option(True, "--zoo/--no-zoo", help="Use bundled zoo models for rows without weights."),
         seed: int = typer.Option(0, "--seed", min=0, help="Seed of patch init/batches and of the placements."),
         threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch default)."),
+        executor: str = typer.Option("serial", "--executor",
+                                     help="serial (one process) | ray (the independent jobs in parallel on a Ray "
+                                          "cluster; pip install 'maqp[ray]'). The records are the same."),
+        address: Optional[str] = typer.Option(None, "--address",
+                                              help="Ray cluster to join (HOST:PORT or 'auto'; default: start a "
+                                                   "local one with every CPU)."),
         from_results: Optional[Path] = typer.Option(
             None, "--from-results",
             help="Only rebuild tables.md/tables.json from the run JSONs in this folder (no computation)."),
@@ -70,7 +76,7 @@ def register(app: typer.Typer) -> None:
                 weights_dir=str(weights_dir) if weights_dir else None, networks=networks,  # type: ignore[arg-type]
                 dataset=dataset, root=str(root) if root else None, ocid_root=str(ocid_root) if ocid_root else None,
                 out=str(out), work=str(work) if work else None, device=device, resume=resume, overwrite=overwrite, train_missing=train_missing,
-                use_zoo=zoo, seed=seed, threads=threads, command=argv,
+                use_zoo=zoo, seed=seed, threads=threads, command=argv, executor=executor, address=address,
             )
             doc = run_reproduce(cfg, log=lambda s: typer.echo(s, err=True))
         except MaqpError as e:

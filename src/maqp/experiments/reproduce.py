@@ -242,6 +242,8 @@ class ReproduceConfig:
     seed: int = 0
     threads: int = 0
     command: str | None = None
+    executor: str = "serial"  # serial | ray (maqp.experiments.executor; the records do not depend on it)
+    address: str | None = None  # the Ray cluster to join (None: a local one on this machine)
 
     def canonical_command(self) -> str:
         """The ``maqp reproduce`` command line that reproduces this run (without --resume/--overwrite)."""
@@ -587,6 +589,9 @@ def make_plan(config: ReproduceConfig) -> Plan:
     if cfg.resume and cfg.overwrite:
         raise ConfigError("--resume and --overwrite exclude each other")
     _check_device(cfg.device)
+    from maqp.experiments.executor import check_executor
+
+    check_executor(cfg.executor, cfg.address)
     if cfg.weights_dir is not None and not Path(cfg.weights_dir).is_dir():
         raise WeightsError(f"--weights-dir: folder not found: {cfg.weights_dir}")
     out = Path(cfg.out)
@@ -1280,6 +1285,7 @@ def run_reproduce(config: ReproduceConfig, log: Callable[[str], None] | None = p
     }
     _write_json(out / "manifest.json", manifest)
     runner = _Runner(plan, say)
+    todo: list[Job] = []
     for job in plan.jobs:
         path = job.path(out)
         if job.reason is not None:
@@ -1289,33 +1295,49 @@ def run_reproduce(config: ReproduceConfig, log: Callable[[str], None] | None = p
         if cfg.resume and _status(path) == "ok":
             say(f"[{job.key}] done (resume)")
             continue
-        say(f"[{job.key}] {NETWORKS[job.network]} {job.variant} on {job.data.label if job.data else '?'}")
-        started = _now()
-        try:
-            res = runner.run_job(job)
-        except Exception as e:  # noqa: BLE001 - one failed job must not lose the others; recorded with its traceback
-            doc = _not_run_doc(plan, job, f"failed: {e}")
-            doc["status"] = "failed"
-            doc["traceback"] = traceback.format_exc()
-            _write_json(path, doc)
-            say(f"[{job.key}] FAILED: {e}")
-            continue
-        doc = {
-            "format": RUN_FORMAT, "status": "ok", "table": job.table, "network": job.network,
-            "network_display": NETWORKS[job.network], "variant": job.variant, **res,
-            "budget": plan.budget.to_dict(),
-            "seeds": {"patch": cfg.seed, "placements": cfg.seed, "split": 123,
-                      "synthetic": job.data.kwargs.get("seed") if job.data else None},
-            "command": cfg.canonical_command(), "argv": cfg.command,
-            "identity": _job_identity(plan, job, res["weights"]["sha256"]),
-            "started": started, "finished": _now(), "env": _env(),
-        }
-        _write_json(path, doc)
-        m = res["metrics"]
-        say(f"[{job.key}] " + ", ".join(f"{k} {v:.4g}" for k, v in m.items() if isinstance(v, (int, float))))
+        todo.append(job)
+    if cfg.executor == "ray":
+        from maqp.experiments.executor import run_jobs_ray
+
+        run_jobs_ray(plan, runner, todo, say)
+    else:
+        for job in todo:
+            execute_job(plan, runner, job, say)
     manifest["finished"] = _now()
     _write_json(out / "manifest.json", manifest)
     return rebuild_tables(out)
+
+
+def execute_job(plan: Plan, runner: "_Runner", job: Job, say: Callable[[str], None]) -> str:
+    """Run one job with ``runner`` and write its JSON (``ok``, or ``failed`` with the traceback); returns the status.
+    The one job runner of both executors (serial here, Ray in :mod:`maqp.experiments.executor`)."""
+    cfg = plan.config
+    path = job.path(plan.out)
+    say(f"[{job.key}] {NETWORKS[job.network]} {job.variant} on {job.data.label if job.data else '?'}")
+    started = _now()
+    try:
+        res = runner.run_job(job)
+    except Exception as e:  # noqa: BLE001 - one failed job must not lose the others; recorded with its traceback
+        doc = _not_run_doc(plan, job, f"failed: {e}")
+        doc["status"] = "failed"
+        doc["traceback"] = traceback.format_exc()
+        _write_json(path, doc)
+        say(f"[{job.key}] FAILED: {e}")
+        return "failed"
+    doc = {
+        "format": RUN_FORMAT, "status": "ok", "table": job.table, "network": job.network,
+        "network_display": NETWORKS[job.network], "variant": job.variant, **res,
+        "budget": plan.budget.to_dict(),
+        "seeds": {"patch": cfg.seed, "placements": cfg.seed, "split": 123,
+                  "synthetic": job.data.kwargs.get("seed") if job.data else None},
+        "command": cfg.canonical_command(), "argv": cfg.command,
+        "identity": _job_identity(plan, job, res["weights"]["sha256"]),
+        "started": started, "finished": _now(), "env": _env(),
+    }
+    _write_json(path, doc)
+    m = res["metrics"]
+    say(f"[{job.key}] " + ", ".join(f"{k} {v:.4g}" for k, v in m.items() if isinstance(v, (int, float))))
+    return "ok"
 
 
 def rebuild_tables(results: str | os.PathLike[str], out: str | os.PathLike[str] | None = None) -> dict[str, Any]:
@@ -1347,6 +1369,7 @@ __all__ = [
     "PUBLIC_BUDGETS",
     "ReproduceConfig",
     "evaluate_glmbs",
+    "execute_job",
     "get_budget",
     "time_glmbs",
     "make_plan",
