@@ -67,9 +67,14 @@ def evaluate_cmd(
     width_decode: str = typer.Option("consistent", "--width-decode", help="consistent | reference."),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),
 ) -> None:
     """O-ACC on held-out single-object and cluttered synthetic scenes, and the hand-grasp rate (top-1 grasp centre
     on the hand or within --radius-m of it) on scenes with a hand; deterministic (fixed seeds, no augmentation)."""
+    from maqp.progress import Progress
+
+    display = Progress.for_cli(progress, as_json)
+    display.start("preparing", None, info="loading torch and the network")
     from maqp.experiments.zoo import evaluate_zoo
     from maqp.weights import load_model
     from maqp.zoo import get_recipe, zoo_path
@@ -86,11 +91,17 @@ def evaluate_cmd(
         model = load_model(path)
         roots = {k: v for k, v in (("single", single_root), ("clutter", clutter_root), ("hands", hands_root))
                  if v is not None}
-        log = None if as_json else (lambda m: typer.echo(m, err=True))
+        log = None if as_json or display.mode == "rich" else (lambda m: typer.echo(m, err=True))
+        display.finish("preparing")
+        if display.active:
+            display.log(f"zoo evaluate {name}: sets {', '.join(kinds)}, {num} scenes each (rendered as read)")
         res = evaluate_zoo(model, num=num, roots=roots, kinds=kinds, radius_m=radius, width_decode=width_decode,
-                           device=device, progress=log)
+                           device=device, progress=log, display=display)
     except MaqpError as e:
+        display.close()
         fail(str(e))
+    finally:
+        display.close()
     res.update(name=name, arch=model.config.name, weights=str(path))
     if as_json:
         print_json(res)

@@ -234,7 +234,8 @@ class HandGraspResult:
 
 @torch.inference_mode()
 def hand_grasp_rate(model: nn.Module, dataset: Any, radius_m: float = 0.02, config: Any = None,
-                    device: str | torch.device = "cpu", batch_size: int | None = None) -> HandGraspResult:
+                    device: str | torch.device = "cpu", batch_size: int | None = None,
+                    progress: Callable[[int], None] | None = None) -> HandGraspResult:
     """Fraction of scenes whose top-1 grasp centre is on the hand or within ``radius_m`` metres of it.
 
     Args:
@@ -244,6 +245,7 @@ def hand_grasp_rate(model: nn.Module, dataset: Any, radius_m: float = 0.02, conf
         radius_m: the safety margin around the hand (metres; paper setting 2 cm).
         config: :class:`maqp.evaluation.OAccConfig` for the post-processing (Gaussian smoothing, peak detection).
         device: where the network runs. batch_size: forward batch (default ``config.batch_size``).
+        progress: called with the number of scenes finished after each batch.
 
     The top-1 grasp is the one O-ACC scores (``post_process`` + ``detect_grasps(num_peaks=1)`` on the crop); its
     centre, in crop coordinates, is mapped to the full frame and measured against the full-frame hand mask with the
@@ -291,6 +293,8 @@ def hand_grasp_rate(model: nn.Module, dataset: Any, radius_m: float = 0.02, conf
                 continue
             d = dataset.hand_distance_m(i, np.asarray(g.centers[:1], np.float64), crop=True)
             dists.append(float(d[0]))
+        if progress is not None:
+            progress(len(dists))
     arr = np.asarray(dists, np.float64)
     hits = int((arr <= r).sum())
     finite = arr[np.isfinite(arr)]
@@ -302,8 +306,11 @@ def hand_grasp_rate(model: nn.Module, dataset: Any, radius_m: float = 0.02, conf
 def evaluate_zoo(model: nn.Module, num: int = 200, roots: dict[str, str | os.PathLike[str]] | None = None,
                  kinds: tuple[str, ...] = ("single", "clutter", "hands"), radius_m: float = 0.02,
                  width_decode: str = "consistent", device: str | torch.device = "cpu",
-                 progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+                 progress: Callable[[str], None] | None = None, display: Any = None) -> dict[str, Any]:
     """O-ACC on the held-out single-object and cluttered scenes and the hand-grasp rate on scenes with a hand.
+
+    ``progress(line)`` gets a line per finished set; ``display`` (a :class:`maqp.progress.Progress`) a phase per
+    set and pass, sized up front (scenes are rendered as they are read).
 
     ``roots`` maps a kind to a pre-rendered folder (else the scenes are rendered, seeds ``HELDOUT_SEEDS``).
     ``width_decode`` ``'consistent'`` inverts the width normalisation the zoo models were trained with (for the
@@ -319,14 +326,17 @@ def evaluate_zoo(model: nn.Module, num: int = 200, roots: dict[str, str | os.Pat
         t = time.perf_counter()
         ds = heldout_dataset(kind, model, num, roots.get(kind))
         src = str(roots[kind]) if kind in roots else f"synthetic seed {ds.seed}"
+        def cb(name: str) -> Callable[[int], None] | None:
+            return None if display is None else display.callback(f"{name} ({src})", len(ds))
+
         if kind == "hands":
-            res = hand_grasp_rate(model, ds, radius_m, ocfg, device)
+            res = hand_grasp_rate(model, ds, radius_m, ocfg, device, progress=cb("hand-grasp rate"))
             out["hand_grasp_rate"] = res.rate
             out["hands"] = res.to_dict() | {"source": src}
-            oacc = evaluate_oacc(model, ds, ocfg, device=device)
+            oacc = evaluate_oacc(model, ds, ocfg, device=device, progress=cb("O-ACC with hands"))
             out["o_acc_hands"] = oacc.o_acc
         else:
-            oacc = evaluate_oacc(model, ds, ocfg, device=device)
+            oacc = evaluate_oacc(model, ds, ocfg, device=device, progress=cb(f"O-ACC {kind}"))
             out[f"o_acc_{kind}"] = oacc.o_acc
             out[kind] = {"o_acc": oacc.o_acc, "n": oacc.n, "successes": oacc.successes, "source": src}
         if progress is not None:
