@@ -640,7 +640,7 @@ class SafeGraspPipeline:
         from maqp.safety.segmentation import HandSegmenter
 
         seg = self.segmenter
-        if isinstance(seg, HandSegmenter):
+        if isinstance(seg, HandSegmenter) or hasattr(seg, "segment_result"):  # (a mask segmented ahead: stream)
             r = seg.segment_result(rgb, depth, key=key)
             return r.mask, r.confidence
         if hasattr(seg, "segment"):
@@ -740,6 +740,8 @@ class SafeGraspPipeline:
             except Exception as e:  # SegmentationError, or anything a foreign segmenter raises
                 seg_error = f"{type(e).__name__}: {e}" if not str(e).startswith(type(e).__name__) else str(e)
             dt = time.perf_counter() - t
+            # a mask segmented ahead (maqp.safety.stream overlap) reports the segmentation's own duration
+            dt = float(getattr(self.segmenter, "measured_s", None) or dt)
             T["segment"] = dt
             deadline = cfg.segmentation_deadline_s
             if seg_error is None and deadline is not None and dt > deadline:

@@ -15,6 +15,7 @@ does not stop the loop: the frame's JSON line gets a ``sink_error`` field and th
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -143,15 +144,161 @@ def _default_echo(msg: str) -> None:
     print(msg, file=sys.stderr)
 
 
+def segment_call(seg: Any, rgb: Any, depth: Any, key: Any) -> tuple[Any, float | None]:
+    """Call a segmenter the way :class:`~maqp.safety.pipeline.SafeGraspPipeline` does: ``(mask, confidence)``
+    (``HandSegmenter.segment_result`` with the key, any ``segment(rgb, depth)``, or a callable; None = no
+    confidence)."""
+    from maqp.safety.segmentation import HandSegmenter
+
+    if isinstance(seg, HandSegmenter):
+        r = seg.segment_result(rgb, depth, key=key)
+        return r.mask, r.confidence
+    if hasattr(seg, "segment"):
+        return seg.segment(rgb, depth), None
+    return seg(rgb, depth), None
+
+
+class _Ready:
+    """The segmenter the pipeline sees for one frame in overlap mode: the mask and confidence computed ahead (or
+    the error), and the segmentation's own duration (``measured_s``, what the pipeline's deadline is checked
+    against). The pipeline validates the mask and applies its confidence floor exactly as without overlap."""
+
+    def __init__(self, result: tuple[Any, float | None] | None, error: BaseException | None, seconds: float) -> None:
+        self.result, self.error, self.measured_s = result, error, seconds
+
+    def segment_result(self, rgb: Any, depth: Any, key: Any = None) -> Any:
+        from types import SimpleNamespace
+
+        if self.error is not None:
+            raise self.error
+        assert self.result is not None
+        return SimpleNamespace(mask=self.result[0], confidence=self.result[1])
+
+    def segment(self, rgb: Any, depth: Any) -> Any:
+        return self.segment_result(rgb, depth).mask
+
+
+_END = object()
+
+
+class _Prefetch:
+    """A thread that reads the source and segments each good frame ahead of the network (``ahead`` frames at most,
+    so memory stays bounded). Yields ``(frame | _END | exception, received_s, ready | None)`` in stream order."""
+
+    def __init__(self, it: Any, segment: Callable[[Any], Any] | None, ahead: int = 1) -> None:
+        import queue
+        import threading
+
+        self._q: Any = queue.Queue(maxsize=max(1, ahead))
+        self._stop = threading.Event()
+        self._it, self._segment = it, segment
+        self._thread = threading.Thread(target=self._work, name="maqp-prefetch", daemon=True)
+        self._thread.start()
+
+    def _put(self, item: Any) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                frame = next(self._it)
+            except StopIteration:
+                self._put((_END, 0.0, None))
+                return
+            except Exception as e:  # noqa: BLE001 - handed to the loop, which records it
+                self._put((e, 0.0, None))
+                return
+            received = time.perf_counter()
+            ready = None
+            if self._segment is not None and frame.ok:
+                t = time.perf_counter()
+                mask, err = None, None
+                try:
+                    mask = self._segment(frame)
+                except Exception as e:  # noqa: BLE001 - the pipeline turns it into segmentation_failed
+                    err = e
+                ready = _Ready(mask, err, time.perf_counter() - t)
+            if not self._put((frame, received, ready)):
+                return
+
+    def get(self) -> tuple[Any, float, _Ready | None]:
+        return self._q.get()
+
+    def close(self) -> None:
+        import queue
+
+        self._stop.set()
+        while True:  # unblock a put
+            try:
+                self._q.get_nowait()
+            except queue.Empty:
+                break
+        self._thread.join(timeout=10)
+
+
+class _Writer:
+    """A thread that runs ``fn(*args)`` jobs in order (the annotation, PNG, video and JSON line of each frame) while
+    the loop goes on with the next frame. The first exception is re-raised by :meth:`close` (and stops the jobs)."""
+
+    def __init__(self, ahead: int = 2) -> None:
+        import queue
+        import threading
+
+        self._q: Any = queue.Queue(maxsize=max(1, ahead))
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="maqp-writer", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            job = self._q.get()
+            if job is None:
+                return
+            if self.error is None:
+                try:
+                    job[0](*job[1:])
+                except BaseException as e:  # noqa: BLE001 - re-raised in the loop's thread
+                    self.error = e
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> None:
+        if self.error is not None:
+            raise self.error
+        self._q.put((fn, *args))
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
+
+
 def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = None, video: bool = True,
                show: bool = False, progress: bool = True, gt: Any = None, fps: float | None = None,
-               echo: Callable[[str], Any] | None = None, sinks: Sequence[FrameSink] = ()) -> dict[str, Any]:
+               echo: Callable[[str], Any] | None = None, sinks: Sequence[FrameSink] = (),
+               overlap: bool = False) -> dict[str, Any]:
     """Run ``pipe`` over ``source`` and write ``out`` (module docstring). Returns the summary dict.
 
     ``pipe(rgb, depth, intrinsics, key=name) -> SafeGraspResult``; ``source`` an iterable context manager of
     :class:`~maqp.safety.sources.frame.Frame`; ``gt``: an object whose ``frame`` attribute is set to the current
-    frame before ``pipe`` runs (the ground-truth segmenter of ``maqp run --segmenter gt``); ``sinks``: extra
+    frame before it is segmented (the ground-truth segmenter of ``maqp run --segmenter gt``); ``sinks``: extra
     :class:`FrameSink` outputs.
+
+    ``overlap``: three stages on three threads — the source is read and frame t+1 segmented (with ``pipe``'s own
+    ``segmenter``) while the network runs on frame t, and frame t-1 is annotated and written meanwhile; the order
+    of frames, lines and sink calls is unchanged, and so is every result (the pipeline sees the same mask; its
+    segmentation deadline is checked against the segmentation's own duration). Without it, one stage after the
+    other, as before.
+
+    Every line carries ``latency_s``: frame received from the source → pipeline result (the grasp); the summary
+    adds ``fps`` (frames / wall time) and the latency's median and 95th percentile.
 
     A source error frame, or any exception while handling one frame, becomes a JSONL line and the loop goes on. A
     frame whose PNG cannot be written gets a ``write_error`` field (no partial PNG is left) and is counted in the
@@ -192,10 +339,10 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
         total = max_frames if total is None else min(total, max_frames)
 
     stats = StreamStats()
-    n_write_errors = 0
-    first_write_error: str | None = None
-    n_sink_errors = 0
-    last_shape: tuple[int, int] = (480, 640)
+    latencies: list[float] = []
+    counts = {"write_errors": 0, "sink_errors": 0}
+    first_write_error: list[str] = []
+    last_shape: list[tuple[int, int]] = [(480, 640)]
     stopped = None
     prog_ctx: Any = None
     task = None
@@ -208,81 +355,141 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
                             TextColumn("{task.fields[status]}"), console=Console(stderr=True), transient=True)
         prog_ctx.start()
         task = prog_ctx.add_task("frames", total=total, status="")
+
+    def emit(jf: Any, count: int, frame: Any, res: Any, line: dict[str, Any], t0: float) -> None:
+        """Annotate, write the PNG / video frame, call the sinks, write the JSON line (in order)."""
+        nonlocal window
+        try:
+            if line.get("status") == "source_error":
+                img = error_image(str(frame.error), last_shape[0], None, str(frame.name))
+            elif res is not None:
+                img = annotate_result(frame.rgb, res, str(frame.name))
+            else:
+                img = error_image(line["status"], last_shape[0], None, str(frame.name))
+        except Exception as e:  # noqa: BLE001 - never a crash of the loop
+            logger.exception("frame %s: annotation failed", frame.name)
+            line.update({"status": f"loop_error: {type(e).__name__}: {e}", "ok": False, "grasp": None})
+            img = error_image(line["status"], last_shape[0], None, str(frame.name))
+            res = None
+        fpath = frames_dir / f"{count:04d}.png"
+        for target, write in ((fpath, lambda: Image.fromarray(img).save(fpath)),
+                              (out / "video", lambda: sink is not None and sink.add(img, file=fpath))):
+            try:
+                write()
+            except Exception as e:  # noqa: BLE001 - a full disk, a removed folder: counted, the loop goes on
+                line["write_error"] = f"{type(e).__name__}: {e}"
+                counts["write_errors"] += 1
+                if not first_write_error:
+                    first_write_error.append(
+                        f"{target}: {e.strerror if isinstance(e, OSError) and e.strerror else e}")
+                if target == fpath:
+                    fpath.unlink(missing_ok=True)  # no partial PNG
+                break
+        if sinks:
+            timings = {k: float(v) for k, v in (getattr(res, "timings", None) or {}).items()
+                       if isinstance(v, (int, float))}
+            timings["loop_s"] = time.perf_counter() - t0
+            for s in sinks:
+                try:
+                    s.write(frame, res, timings)
+                except Exception as e:  # noqa: BLE001 - one failing sink must not stop the loop
+                    logger.exception("sink %r failed on frame %s", s, frame.name)
+                    line.setdefault("sink_error", f"{type(s).__name__}: {type(e).__name__}: {e}")
+                    counts["sink_errors"] += 1
+        try:
+            if window is not None and not window.show(img):
+                window = None
+        except Exception as e:  # noqa: BLE001
+            line["display_error"] = f"{type(e).__name__}: {e}"
+        line["loop_s"] = time.perf_counter() - t0
+        jf.write(json.dumps(line, allow_nan=False, default=json_default) + "\n")
+        jf.flush()
+        stats.add(line)
+        if prog_ctx is not None:
+            prog_ctx.update(task, advance=1, status=line["status"][:40])
+
+    seg = getattr(pipe, "segmenter", None) if overlap else None
+
+    def segment_ahead(frame: Any) -> Any:
+        if gt is not None:
+            gt.frame = frame
+        return segment_call(seg, frame.rgb, frame.depth, frame.name)
+
     t_start = time.perf_counter()
+    prefetch: _Prefetch | None = None
+    writer: _Writer | None = None
     try:
         with results_path.open("w") as jf, source:
             it = iter(source)
+            if overlap:
+                prefetch = _Prefetch(it, segment_ahead if seg is not None else None, ahead=1)
+                writer = _Writer(ahead=2)
             count = 0
             while max_frames is None or count < max_frames:
-                try:
-                    frame = next(it)
-                except StopIteration:
-                    break
-                except Exception as e:  # noqa: BLE001 - a source that dies mid-stream ends the run, recorded
-                    stopped = f"{type(e).__name__}: {e}"
-                    echo(f"source stopped: {stopped}")
-                    break
+                ready = None
+                if prefetch is not None:
+                    item, received, ready = prefetch.get()
+                    if item is _END:
+                        break
+                    if isinstance(item, BaseException):
+                        stopped = f"{type(item).__name__}: {item}"
+                        echo(f"source stopped: {stopped}")
+                        break
+                    frame = item
+                else:
+                    try:
+                        frame = next(it)
+                    except StopIteration:
+                        break
+                    except Exception as e:  # noqa: BLE001 - a source that dies mid-stream ends the run, recorded
+                        stopped = f"{type(e).__name__}: {e}"
+                        echo(f"source stopped: {stopped}")
+                        break
+                    received = time.perf_counter()
                 t0 = time.perf_counter()
                 line: dict[str, Any] = {"frame": count, "index": int(frame.index), "name": str(frame.name),
                                         "timestamp": float(frame.timestamp)}
-                img = None
                 res = None
                 try:
                     if not frame.ok:
                         line.update({"status": "source_error", "ok": False, "grasp": None, "error": frame.error})
-                        img = error_image(str(frame.error), last_shape, None, str(frame.name))
                     else:
-                        last_shape = frame.shape or last_shape
-                        if gt is not None:
-                            gt.frame = frame
-                        res = pipe(frame.rgb, frame.depth, frame.intrinsics, key=frame.name)
+                        last_shape[0] = frame.shape or last_shape[0]
+                        if ready is not None:
+                            pipe.segmenter = ready
+                            try:
+                                res = pipe(frame.rgb, frame.depth, frame.intrinsics, key=frame.name)
+                            finally:
+                                pipe.segmenter = seg
+                        else:
+                            if gt is not None:
+                                gt.frame = frame
+                            res = pipe(frame.rgb, frame.depth, frame.intrinsics, key=frame.name)
                         line.update(res.to_json())
                         line["source"] = {k: v for k, v in frame.meta.items()
                                           if isinstance(v, (int, float, str, bool)) and not isinstance(v, np.generic)}
-                        img = annotate_result(frame.rgb, res, str(frame.name))
                 except Exception as e:  # noqa: BLE001 - never a crash of the loop
                     logger.exception("frame %s failed", frame.name)
                     line.update({"status": f"loop_error: {type(e).__name__}: {e}", "ok": False, "grasp": None})
-                    img = error_image(line["status"], last_shape, None, str(frame.name))
                     res = None
-                fpath = frames_dir / f"{count:04d}.png"
-                for target, write in ((fpath, lambda: Image.fromarray(img).save(fpath)),
-                                      (out / "video", lambda: sink is not None and sink.add(img, file=fpath))):
-                    try:
-                        write()
-                    except Exception as e:  # noqa: BLE001 - a full disk, a removed folder: counted, the loop goes on
-                        line["write_error"] = f"{type(e).__name__}: {e}"
-                        n_write_errors += 1
-                        if first_write_error is None:
-                            first_write_error = \
-                                f"{target}: {e.strerror if isinstance(e, OSError) and e.strerror else e}"
-                        if target == fpath:
-                            fpath.unlink(missing_ok=True)  # no partial PNG
-                        break
-                if sinks:
-                    timings = {k: float(v) for k, v in (getattr(res, "timings", None) or {}).items()
-                               if isinstance(v, (int, float))}
-                    timings["loop_s"] = time.perf_counter() - t0
-                    for s in sinks:
-                        try:
-                            s.write(frame, res, timings)
-                        except Exception as e:  # noqa: BLE001 - one failing sink must not stop the loop
-                            logger.exception("sink %r failed on frame %s", s, frame.name)
-                            line.setdefault("sink_error", f"{type(s).__name__}: {type(e).__name__}: {e}")
-                            n_sink_errors += 1
-                try:
-                    if window is not None and not window.show(img):
-                        window = None
-                except Exception as e:  # noqa: BLE001
-                    line["display_error"] = f"{type(e).__name__}: {e}"
-                line["loop_s"] = time.perf_counter() - t0
-                jf.write(json.dumps(line, allow_nan=False, default=json_default) + "\n")
-                jf.flush()
-                stats.add(line)
+                line["latency_s"] = time.perf_counter() - received
+                latencies.append(line["latency_s"])
+                if writer is not None:
+                    writer.submit(emit, jf, count, frame, res, line, t0)
+                else:
+                    emit(jf, count, frame, res, line, t0)
                 count += 1
-                if prog_ctx is not None:
-                    prog_ctx.update(task, advance=1, status=line["status"][:40])
+            if writer is not None:
+                w, writer = writer, None
+                w.close()  # the last frames' outputs; re-raises a failed results.jsonl write
+    except BaseException:
+        if writer is not None:  # the loop failed: results.jsonl is closed, the pending lines are lost
+            with contextlib.suppress(BaseException):
+                writer.close()
+        raise
     finally:
+        if prefetch is not None:
+            prefetch.close()
         if prog_ctx is not None:
             prog_ctx.stop()
         try:
@@ -296,22 +503,28 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
                 except Exception as e:  # noqa: BLE001 - report, close the others
                     logger.exception("closing sink %r failed", s)
                     echo(f"sink {type(s).__name__}: close failed: {type(e).__name__}: {e}")
-                    n_sink_errors += 1
+                    counts["sink_errors"] += 1
 
+    wall = time.perf_counter() - t_start
+    lat = sorted(latencies)
     summary = {
         "frames": stats.frames,
         "grasps": stats.grasps,
         "statuses": stats.statuses,
         "median_latency": stats.median_timings(),
-        "wall_s": time.perf_counter() - t_start,
+        "wall_s": wall,
+        "fps": stats.frames / wall if wall > 0 else None,
+        "latency_ms": None if not lat else {"median": 1000 * statistics.median(lat),
+                                            "p95": 1000 * lat[min(len(lat) - 1, int(0.95 * len(lat)))]},
+        "overlap": bool(overlap),
         "results": str(results_path),
         "frames_dir": str(frames_dir),
         "video": None if video_path is None else str(video_path),
         "video_backend": None if sink is None else sink.backend,
         "source_stopped": stopped,
-        "write_errors": n_write_errors,
-        "first_write_error": first_write_error,
+        "write_errors": counts["write_errors"],
+        "first_write_error": first_write_error[0] if first_write_error else None,
     }
     if sinks:
-        summary["sink_errors"] = n_sink_errors
+        summary["sink_errors"] = counts["sink_errors"]
     return summary
