@@ -115,6 +115,8 @@ class ExecutionChoice:
         for name, r in self.probe.items():
             if r.get("error"):
                 parts.append(f"{name} failed")
+            elif r.get("dropped"):
+                parts.append(f"{name} {r['median_ms']:.1f} ms ({r['ratio']:.2f}x, dropped)")
             else:
                 parts.append(f"{name} {r['median_ms']:.1f} ms ({r['ratio']:.2f}x{'' if r['ok'] else ', off tolerance'})")
         how = {"probe": "measured", "cache": "measured earlier (cache)", "forced": "forced"}.get(self.how, self.how)
@@ -193,14 +195,16 @@ def _timed(fn: Callable[[], Any]) -> float:
 
 def probe_execution(model: nn.Module, input_shape: Sequence[int], *, candidates: Sequence[str] | None = None,
                     compile: bool = False, repeats: int = 5, warmup: int = 1, atol: float = 5e-3,
-                    min_gain: float = 0.05, measure: Callable[[str, Callable[[], Any]], float] | None = None,
+                    min_gain: float = 0.05, slow_cutoff: float = 3.0,
+                    measure: Callable[[str, Callable[[], Any]], float] | None = None,
                     progress: Callable[[str], Any] | None = None) -> ExecutionChoice:
     """Time and check every candidate; return the choice (module docstring).
 
     ``input_shape`` ``(1, C, S, S)``. ``candidates`` default: every variant except the compiled ones unless
     ``compile``. ``measure(name, fn) -> seconds`` replaces the wall-clock timing of one call (tests); the outputs
     are always computed for real. A candidate is chosen only when its median is below ``(1 - min_gain)`` × fp32
-    NCHW's median and it is within ``atol`` of fp32 NCHW.
+    NCHW's median and it is within ``atol`` of fp32 NCHW. A candidate whose first timed call is over
+    ``slow_cutoff`` × fp32 NCHW's is not timed further (``dropped``; its one time is reported).
     """
     if repeats < 1 or warmup < 0:
         raise ConfigError(f"probe_execution: repeats must be >= 1 and warmup >= 0, got {repeats}, {warmup}")
@@ -209,8 +213,7 @@ def probe_execution(model: nn.Module, input_shape: Sequence[int], *, candidates:
     names = list(candidates) if candidates is not None else [v for v in VARIANTS if compile or not _SPECS[v].compile]
     for n in names:
         variant_spec(n)
-    if "fp32" not in names:
-        names.insert(0, "fp32")
+    names = ["fp32"] + [n for n in dict.fromkeys(names) if n != "fp32"]  # the reference first, each once
     p = next(iter(model.parameters()), None)
     device = p.device if p is not None else torch.device("cpu")
     g = torch.Generator().manual_seed(0)
@@ -221,6 +224,7 @@ def probe_execution(model: nn.Module, input_shape: Sequence[int], *, candidates:
     runs: dict[str, Callable[[], tuple[torch.Tensor, ...]]] = {}
     res: dict[str, dict[str, Any]] = {}
     ref: tuple[torch.Tensor, ...] | None = None
+    first_ms: dict[str, float] = {}
     for n in names:
         try:
             say(f"probe: preparing {n}")
@@ -228,10 +232,17 @@ def probe_execution(model: nn.Module, input_shape: Sequence[int], *, candidates:
             outs = fn()  # first call: compiles, allocates; also the outputs checked below
             for _ in range(max(warmup - 1, 0)):
                 fn()
+            first_ms[n] = 1000.0 * float(measure(n, fn))  # one timed call before the rounds
         except Exception as e:  # noqa: BLE001 - a variant that cannot run here is reported, never chosen
             if n == "fp32":
                 raise
             res[n] = {"error": f"{type(e).__name__}: {e}"[:300], "ok": False}
+            continue
+        if n != "fp32" and first_ms[n] > slow_cutoff * first_ms["fp32"]:
+            # far slower than fp32 on its first timed call (bf16 emulated on an AVX2 CPU: 10-30x): it cannot win,
+            # and timing it for every round would make the probe take minutes
+            res[n] = {"max_abs_err": None, "ok": False, "times_ms": [first_ms[n]], "dropped":
+                      f"slower than {slow_cutoff:g}x fp32 NCHW on its first timed call; not timed further"}
             continue
         if n == "fp32":
             ref = outs
@@ -248,7 +259,9 @@ def probe_execution(model: nn.Module, input_shape: Sequence[int], *, candidates:
         for n, fn in runs.items():
             res[n]["times_ms"].append(1000.0 * float(measure(n, fn)))
     base = statistics.median(res["fp32"]["times_ms"])
-    for n in runs:
+    for n in res:
+        if "times_ms" not in res[n]:
+            continue
         med = statistics.median(res[n]["times_ms"])
         res[n]["median_ms"] = med
         res[n]["ratio"] = med / base if base > 0 else float("nan")
