@@ -111,12 +111,13 @@ def _is_run_output(p: Path) -> bool:
 
 def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = None, video: bool = True,
                show: bool = False, progress: bool = True, gt: _GroundTruth | None = None,
-               fps: float | None = None, echo: Any = None, sinks: Sequence[Any] = ()) -> dict[str, Any]:
+               fps: float | None = None, echo: Any = None, sinks: Sequence[Any] = (),
+               overlap: bool = False) -> dict[str, Any]:
     """The stream loop of ``maqp run``: :func:`maqp.safety.stream.run_stream` with messages through typer."""
     from maqp.safety.stream import run_stream as _run_stream
 
     return _run_stream(pipe, source, out, max_frames=max_frames, video=video, show=show, progress=progress, gt=gt,
-                       fps=fps, echo=echo or (lambda msg: typer.echo(msg, err=True)), sinks=sinks)
+                       fps=fps, echo=echo or (lambda msg: typer.echo(msg, err=True)), sinks=sinks, overlap=overlap)
 
 
 def _json_default(o: Any) -> Any:
@@ -131,7 +132,9 @@ def register(app: typer.Typer) -> None:
     def run(
         weights: Path = typer.Option(..., "--weights", "-w", help="Grasp-network weights (.safetensors, or zoo:NAME)."),
         source: str = typer.Option(..., "--source", "-s",
-                                   help="replay:DIR | realsense[:SERIAL] | realsense-bag:FILE | synthetic[:SEED]"),
+                                   help="replay:DIR | realsense[:SERIAL] | realsense-bag:FILE | synthetic[:SEED] | "
+                                        "rosbag:PATH (ROS 1/2 bag or MCAP; --source-opt color_topic=, "
+                                        "depth_topic=, info_topic=, tolerance_s=)"),
         out: Path = typer.Option(..., "--out", "-o", help="Output folder (frames/, results.jsonl, video); must be "
                                                            "new or empty unless --overwrite."),
         overwrite: bool = typer.Option(False, "--overwrite",
@@ -163,8 +166,31 @@ def register(app: typer.Typer) -> None:
         inpaint: bool = typer.Option(True, "--inpaint/--no-inpaint", help="Fill depth holes before normalising."),
         device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
         threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch default)."),
-        channels_last: bool = typer.Option(False, "--channels-last", help="Run the network channels-last."),
-        autocast: Optional[str] = typer.Option(None, "--autocast", help="bf16 | fp16 mixed precision."),
+        channels_last: bool = typer.Option(False, "--channels-last",
+                                           help="Run the network channels-last (same as --precision channels_last)."),
+        autocast: Optional[str] = typer.Option(None, "--autocast",
+                                               help="bf16 | fp16 mixed precision (bf16: as --precision bf16)."),
+        precision: str = typer.Option("auto", "--precision", "--backend",
+                                      help="auto (measured on this machine once, cached) | fp32 | channels_last | "
+                                           "bf16 | bf16_channels_last | compile | compile_channels_last."),
+        probe_compile: bool = typer.Option(False, "--probe-compile",
+                                           help="Let --precision auto also try torch.compile (first call: minutes)."),
+        reprobe: bool = typer.Option(False, "--reprobe", help="Measure --precision auto again, ignoring the cache."),
+        reuse_every: int = typer.Option(1, "--reuse-every", min=1,
+                                        help="Temporal reuse: run GLMBS at least every K frames and reuse the last "
+                                             "adaptation in between while the hand mask stays put (1: every frame)."),
+        reuse_iou: float = typer.Option(0.8, "--reuse-iou", min=0.0, max=1.0,
+                                        help="Temporal reuse: adapt again when the mask IoU with the last adapted "
+                                             "frame's drops below this."),
+        reuse_shift: float = typer.Option(4.0, "--reuse-shift-px", min=0.0,
+                                          help="Temporal reuse: adapt again when the mask centroid moved more than "
+                                               "this (network pixels)."),
+        overlap: bool = typer.Option(True, "--overlap/--no-overlap",
+                                     help="Segment frame t+1 and write frame t-1 on other threads while the network "
+                                          "runs on frame t (same results)."),
+        clean_reference: bool = typer.Option(True, "--clean-reference/--no-clean-reference",
+                                             help="Also run the unprotected network for the q-clean panel (one more "
+                                                  "forward per frame with a hand)."),
         allow_other_network: bool = typer.Option(False, "--allow-other-network",
                                                  help="Accept a patch trained on other weights."),
         source_opt: Optional[list[str]] = typer.Option(None, "--source-opt",
@@ -172,6 +198,15 @@ def register(app: typer.Typer) -> None:
         fps: Optional[float] = typer.Option(None, "--fps", help="Video frame rate (default: the source's or 6)."),
         progress: bool = typer.Option(True, "--progress/--no-progress"),
         as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+        record_bag: Optional[Path] = typer.Option(
+            None, "--record-bag", help="Also write the results as a ROS 2 bag folder (MCAP): /maqp/grasp "
+                                       "PoseStamped, /maqp/grasp/width, /maqp/hand_mask, /maqp/quality, /maqp/status "
+                                       "on the input's stamps (pip install 'maqp[rosbag]')."),
+        rerun: bool = typer.Option(False, "--rerun", help="Stream RGB, depth, hand mask, quality before/after "
+                                                          "protection, the grasp and latencies to a spawned Rerun "
+                                                          "viewer (pip install 'maqp[rerun]')."),
+        rerun_save: Optional[Path] = typer.Option(None, "--rerun-save",
+                                                  help="Write that Rerun recording to FILE.rrd."),
     ) -> None:
         """Run the safe-grasp pipeline on a frame source and write annotated frames + results.jsonl."""
         try:
@@ -196,6 +231,7 @@ def register(app: typer.Typer) -> None:
                 raise ConfigError(f"--protection {protection} needs --patch DIR (a patch pair trained with "
                                   "'maqp patch train'); use --protection zero for hand zeroing alone")
             model = load_model(weights, arch=arch)
+            execution = _choose_execution(model, precision, channels_last, autocast, device, probe_compile, reprobe)
             pp = None
             if patch is not None and protection in ("maqp", "patch"):
                 pp = load_patch(patch)
@@ -214,14 +250,29 @@ def register(app: typer.Typer) -> None:
                 depth_range_m=_pair(depth_range, "--depth-range"), grasp_threshold=threshold,
                 num_grasps=num_grasps, hand_check=hand_check, clearance_m=clearance_m, width_decode=width_decode,
                 segmentation_deadline_s=None if deadline_ms is None else deadline_ms / 1000.0,
-                inpaint_depth=inpaint, channels_last=channels_last, autocast=autocast)
+                inpaint_depth=inpaint, channels_last=execution.spec.channels_last,
+                autocast=autocast if autocast is not None else execution.spec.autocast,
+                compile=execution.spec.compile, clean_reference=clean_reference)
             if device.startswith("cuda") and not torch.cuda.is_available():
                 raise ConfigError(f"--device {device}: CUDA is not available")
-            pipe = SafeGraspPipeline(model, seg, pp, cfg, device=device)
+            temporal = None
+            if reuse_every > 1 and protection == "maqp":
+                from maqp.safety.temporal import TemporalReuse, TemporalReuseConfig
+
+                temporal = TemporalReuse(TemporalReuseConfig(every_k=reuse_every, min_iou=reuse_iou,
+                                                             max_shift_px=reuse_shift))
+            pipe = SafeGraspPipeline(model, seg, pp, cfg, device=device, temporal=temporal)
             src = create_source(source, **_kv(source_opt, "--source-opt"))
             prepare_output_dir(Path(out), "--out", overwrite, _is_run_output, "an earlier run")
+            from maqp.safety.sinks import make_sinks
+
+            sinks = make_sinks(record_bag, rerun, rerun_save)
             summary = run_stream(pipe, src, out, max_frames=max_frames, video=video, show=show, progress=progress,
-                                 gt=gt, fps=fps)
+                                 gt=gt, fps=fps, sinks=sinks)
+            if hasattr(src, "report"):  # e.g. a ROS bag's topics and unpaired messages
+                summary["source_report"] = src.report()
+            if sinks:
+                summary["outputs"] = [s.summary() for s in sinks]
             summary["settings"] = {"weights": str(weights), "arch": model.config.name, "patch": None if pp is None
                                    else str(patch), "source": source, "segmenter": segmenter,
                                    "device": device, "config": cfg.to_dict()}
