@@ -268,14 +268,16 @@ def register(app: typer.Typer) -> None:
 
             sinks = make_sinks(record_bag, rerun, rerun_save)
             summary = run_stream(pipe, src, out, max_frames=max_frames, video=video, show=show, progress=progress,
-                                 gt=gt, fps=fps, sinks=sinks)
+                                 gt=gt, fps=fps, sinks=sinks, overlap=overlap)
             if hasattr(src, "report"):  # e.g. a ROS bag's topics and unpaired messages
                 summary["source_report"] = src.report()
             if sinks:
                 summary["outputs"] = [s.summary() for s in sinks]
             summary["settings"] = {"weights": str(weights), "arch": model.config.name, "patch": None if pp is None
                                    else str(patch), "source": source, "segmenter": segmenter,
-                                   "device": device, "config": cfg.to_dict()}
+                                   "device": device, "config": cfg.to_dict(), "threads": torch.get_num_threads(),
+                                   "execution": execution.to_dict(),
+                                   "temporal": None if temporal is None else temporal.stats()}
             from maqp.train.state import atomic_write_text
 
             atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=1, default=_json_default) + "\n")
@@ -292,11 +294,44 @@ def register(app: typer.Typer) -> None:
         lat = summary["median_latency"]
         order = ["segment", "preprocess", "forward_clean", "patch", "adapt", "forward", "postprocess", "total"]
         typer.echo("median latency: " + ", ".join(f"{k} {lat[k]['median_ms']:.1f} ms" for k in order if k in lat))
+        if summary.get("fps"):
+            e2e = summary.get("latency_ms") or {}
+            typer.echo(f"{summary['fps']:.2f} frames/s, end-to-end latency median {e2e.get('median', 0):.0f} ms "
+                       f"(p95 {e2e.get('p95', 0):.0f} ms); execution {summary['settings']['execution']['variant']}")
+        tr = summary["settings"].get("temporal")
+        if tr:
+            typer.echo(f"temporal reuse: GLMBS on {tr['refreshes']} frames, reused on {tr['reuses']}")
         if summary["video"]:
             typer.echo(f"video: {summary['video']} ({summary['video_backend']})")
         if summary["source_stopped"]:
             typer.echo(f"warning: the source stopped early: {summary['source_stopped']}", err=True)
         _exit_on_write_errors(summary, out)
+
+
+def _choose_execution(model: Any, precision: str, channels_last: bool, autocast: str | None, device: str,
+                      probe_compile: bool, reprobe: bool) -> Any:
+    """The network's execution variant (``maqp.models.execution``): ``--channels-last`` / ``--autocast`` force
+    theirs; ``--precision auto`` on the CPU measures (once per machine and network, cached); on CUDA auto is fp32."""
+    from maqp.errors import ConfigError
+    from maqp.models.execution import PRECISIONS, choose_execution
+
+    if precision not in PRECISIONS:
+        raise ConfigError(f"--precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
+    if channels_last or autocast is not None:
+        if precision != "auto":
+            raise ConfigError("--precision NAME and --channels-last/--autocast both choose the execution; give one")
+        if autocast not in (None, "bf16", "fp16"):
+            raise ConfigError(f"--autocast {autocast!r}: bf16 | fp16")
+        precision = ("bf16_channels_last" if channels_last else "bf16") if autocast == "bf16" else \
+            ("channels_last" if channels_last else "fp32")
+    size = int(model.config.input_size)
+    shape = (1, int(model.config.in_channels), size, size)
+    if precision == "auto" and not device.startswith("cpu"):
+        precision = "fp32"  # the probe measures CPU variants
+    choice = choose_execution(model, shape, precision, compile=probe_compile, reprobe=reprobe,
+                              progress=lambda msg: None)
+    typer.echo(choice.summary(), err=True)
+    return choice
 
 
 def _exit_on_write_errors(summary: dict[str, Any], out: Path) -> None:

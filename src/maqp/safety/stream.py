@@ -423,7 +423,7 @@ def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = No
             it = iter(source)
             if overlap:
                 prefetch = _Prefetch(it, segment_ahead if seg is not None else None, ahead=1)
-                writer = _Writer(ahead=2)
+                writer = _Writer(ahead=2) if window is None else None  # GUI calls stay on this thread
             count = 0
             while max_frames is None or count < max_frames:
                 ready = None
