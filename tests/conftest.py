@@ -11,6 +11,14 @@ import torch
 torch.set_num_threads(min(2, os.cpu_count() or 1))
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _cache_dir(tmp_path_factory) -> None:
+    """The execution-choice cache (``maqp run --precision auto``) of a test session lives in a temporary folder,
+    never in the user's ``~/.cache/maqp``."""
+    if "MAQP_CACHE_DIR" not in os.environ:
+        os.environ["MAQP_CACHE_DIR"] = str(tmp_path_factory.mktemp("maqp_cache"))
+
+
 def _shared_root() -> Path | None:
     env = os.environ.get("MAQP_SHARED")
     if not env:
