@@ -106,6 +106,10 @@ def create_dataset(name: str, root: str | os.PathLike | None = None, split: str 
     Raises:
         ConfigError: unknown name (the message lists the known ones), split or option.
         DataError: missing root folder or a broken dataset layout.
+
+    >>> ds = create_dataset("synthetic", num_scenes=4, seed=0)     # rendered here: no files needed
+    >>> len(ds), tuple(ds[0]["x"].shape), tuple(ds[0]["pos"].shape)  # RGBD network input, quality target
+    (4, (4, 224, 224), (1, 224, 224))
     """
     if not isinstance(name, str):
         raise ConfigError(f"dataset name: expected a string, got {name!r}")

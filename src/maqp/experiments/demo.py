@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 
 from maqp.errors import ConfigError, DataError
+from maqp.weights.identity import tensor_digest, weights_identity  # noqa: F401 - re-exported (moved there)
 
 logger = logging.getLogger(__name__)
 
@@ -203,74 +204,11 @@ class DemoConfig:
 
 
 # ------------------------------------------------------------------------------------------------------ zoo, patches
-def patch_dir() -> Path:
-    """The folder of the bundled patches (``maqp/zoo/patches``)."""
-    return Path(__file__).resolve().parents[1] / "zoo" / "patches"
-
-
-def _patch_dirs() -> list[Path]:
-    """Where zoo patches are looked up, in order: the package's :func:`patch_dir`, then ``patches/`` in the user
-    zoo folder (``$MAQP_ZOO_DIR``, where the on-demand zoo models live too)."""
-    return [patch_dir(), Path(_zoo().user_zoo_dir()) / "patches"]
-
-
-def bundled_patch_candidates(name: str) -> list[Path]:
-    """Every existing ``NAME.safetensors`` patch file of zoo model ``name``, in lookup order (:func:`_patch_dirs`)."""
-    return [d / f"{name}.safetensors" for d in _patch_dirs() if (d / f"{name}.safetensors").is_file()]
-
-
-def bundled_patch_path(name: str) -> Path | None:
-    """The first patch of zoo model ``name`` (``maqp/zoo/patches/NAME.safetensors``, else the user zoo folder's
-    ``patches/NAME.safetensors``), or None."""
-    c = bundled_patch_candidates(name)
-    return c[0] if c else None
-
-
-def list_bundled_patches() -> list[str]:
-    """Names of the zoo models that have a patch (bundled or in the user zoo folder)."""
-    names: set[str] = set()
-    for d in _patch_dirs():
-        if d.is_dir():
-            names.update(p.stem for p in d.glob("*.safetensors"))
-    return sorted(names)
-
-
-def tensor_digest(state_dict: dict[str, Any]) -> str:
-    """SHA-256 over a state dict's tensors as float32 (names sorted; name, shape and the little-endian bytes of each
-    tensor). Independent of the file it came from: re-saving the same tensors (e.g. ``export_zoo_weights``, which
-    rewrites the sidecar) keeps it; storing them in float16 changes it (then ``trained_sha256`` links the files)."""
-    import hashlib
-
-    import torch
-
-    h = hashlib.sha256()
-    for k in sorted(state_dict):
-        v = state_dict[k]
-        if not isinstance(v, torch.Tensor):
-            continue
-        t = v.detach().cpu()
-        t = t.float() if t.is_floating_point() else t
-        h.update(k.encode())
-        h.update(str(tuple(t.shape)).encode() + str(t.dtype).encode())
-        h.update(t.contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
-def weights_identity(path: str | os.PathLike[str], model: Any) -> dict[str, Any]:
-    """The identity of a network file: ``weights_sha256`` (the file's SHA-256), ``trained_sha256`` (the SHA-256
-    of the training run's file this one was exported from, from the sidecar's ``provenance``; None if absent)
-    and ``weights_tensor_sha256`` (:func:`tensor_digest` of the loaded model's state dict)."""
-    from maqp.weights import sha256_file
-    from maqp.weights.io import read_sidecar
-
-    try:
-        meta = read_sidecar(path)
-    except Exception:  # noqa: BLE001 - an unreadable sidecar only loses the provenance link; load_model checked it
-        meta = {}
-    prov = meta.get("provenance") if isinstance(meta, dict) else None
-    trained = prov.get("trained_sha256") if isinstance(prov, dict) else None
-    return {"weights_sha256": sha256_file(path), "trained_sha256": trained if isinstance(trained, str) else None,
-            "weights_tensor_sha256": tensor_digest(model.state_dict())}
+# the patches of the zoo models are looked up by maqp.zoo (the loader of maqp.SafeGrasper uses them too)
+from maqp.zoo import list_zoo_patches as list_bundled_patches  # noqa: E402,F401 - the demo's names for them
+from maqp.zoo import zoo_patch_candidates as bundled_patch_candidates  # noqa: E402
+from maqp.zoo import zoo_patch_dir as patch_dir  # noqa: E402
+from maqp.zoo import zoo_patch_path as bundled_patch_path  # noqa: E402,F401
 
 
 def _patch_weights_match(patch: Any, ident: dict[str, Any]) -> bool | None:

@@ -87,6 +87,12 @@ def create_model(
     no weight. Errors: ConfigError for a bad name or argument,
     WeightsError when the file is missing, unreadable or does not fit (the message lists every bad key).
     The model is returned in training mode, as ``nn.Module`` does; call ``.eval()`` for inference.
+
+    >>> import torch
+    >>> net = create_model("ggcnn2", in_channels=4).eval()
+    >>> pos, cos, sin, width = net(torch.zeros(1, 4, 96, 96))  # fully convolutional: any fitting side
+    >>> tuple(pos.shape)
+    (1, 1, 96, 96)
     """
     cls = get_model_class(name)
     cs = cls.default_config.channel_size if channel_size is None else channel_size

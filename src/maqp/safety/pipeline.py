@@ -143,6 +143,10 @@ STAGES: tuple[str, ...] = ("validate", "segment", "preprocess", "forward_clean",
 class SafeGraspConfig:
     """Settings of :class:`SafeGraspPipeline`; defaults are the paper's / the reference real-time script's.
 
+    >>> cfg = SafeGraspConfig(protection="zero", dilate_px=3)          # hand zeroing only, a wider margin
+    >>> cfg.protection, cfg.depth_range_m, cfg.glmbs.iterations
+    ('zero', (0.1, 0.8), 1)
+
     Attributes:
         protection: ``'maqp'`` (patch + GLMBS + zeroing), ``'patch'`` (patch + zeroing), ``'zero'`` (zeroing only)
             or ``'none'`` (module docstring).

@@ -33,7 +33,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from maqp.models import GraspModel
 
 __all__ = ["ZooRecipe", "ZooEntry", "ZOO_DIR", "HELDOUT_SEEDS", "TRAIN_DATA", "ZOO_PREFIX", "recipes",
-           "get_recipe", "list_zoo", "zoo_path", "user_zoo_dir", "load_zoo_model", "resolve_zoo_spec"]
+           "get_recipe", "list_zoo", "zoo_path", "user_zoo_dir", "load_zoo_model", "resolve_zoo_spec", "zoo_patch_dir",
+           "zoo_patch_candidates", "zoo_patch_path", "list_zoo_patches"]
 
 #: the folder of the bundled files (inside the installed package)
 ZOO_DIR = Path(__file__).resolve().parent
@@ -219,6 +220,42 @@ def list_zoo() -> list[ZooEntry]:
         out.append(ZooEntry(r.name, r.arch, r.channel_size, r.bundled, None if p is None else str(p),
                             None if p is None else p.stat().st_size, dtype, metrics, r.note))
     return out
+
+
+def zoo_patch_dir() -> Path:
+    """The folder of the bundled patches (``maqp/zoo/patches``)."""
+    return ZOO_DIR / "patches"
+
+
+def _patch_dirs() -> list[Path]:
+    """Where zoo patches are looked up, in order: the package's :func:`zoo_patch_dir`, then ``patches/`` in the user
+    zoo folder (``$MAQP_ZOO_DIR``, where the on-demand zoo models live too)."""
+    return [zoo_patch_dir(), user_zoo_dir() / "patches"]
+
+
+def zoo_patch_candidates(name: str) -> list[Path]:
+    """Every existing ``NAME.safetensors`` patch file of zoo model ``name``, in lookup order (bundled first)."""
+    return [d / f"{name}.safetensors" for d in _patch_dirs() if (d / f"{name}.safetensors").is_file()]
+
+
+def zoo_patch_path(name: str) -> Path | None:
+    """The first patch of zoo model ``name`` (``maqp/zoo/patches/NAME.safetensors``, else the user zoo folder's
+    ``patches/NAME.safetensors``), or None.
+
+    >>> zoo_patch_path("grconvnet_synth_rgbd_ch16").name
+    'grconvnet_synth_rgbd_ch16.safetensors'
+    """
+    c = zoo_patch_candidates(name)
+    return c[0] if c else None
+
+
+def list_zoo_patches() -> list[str]:
+    """Names of the zoo models that have a patch (bundled or in the user zoo folder)."""
+    names: set[str] = set()
+    for d in _patch_dirs():
+        if d.is_dir():
+            names.update(p.stem for p in d.glob("*.safetensors"))
+    return sorted(names)
 
 
 def load_zoo_model(name: str) -> GraspModel:
