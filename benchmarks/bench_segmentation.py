@@ -33,6 +33,9 @@ from typing import Any
 import numpy as np
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+#: the seeded photo split (maqp.patch.paste.split_hand_photos) used by --hands-split in safety-eval / patch train:
+#: segmenter options are tuned on 'train' only, and 'eval' is reported as held out.
+SPLIT_SEED, SPLIT_TRAIN_FRACTION = 0, 0.5
 
 
 def load_pairs(data: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -89,19 +92,24 @@ def run_backend(label: str, name: str, kw: dict[str, Any], pairs: list, data: Pa
     if name == "mask" and not kw:
         kw = {"folder": str(data / "masks")}
     seg = create_segmenter(name, **kw)
+    resolved = {"class": type(seg).__name__, "name": seg.name,
+                "landmark_source": getattr(seg, "landmark_source", None)}
     try:
         for _ in range(warmup):
+            seg.reset()
             seg.segment(pairs[0][1], key=pairs[0][0])
         per_image = []
         for stem, rgb, gt in pairs:
+            seg.reset()  # each photo is an independent scene: no temporal prior from the previous one
             t0 = time.perf_counter()
-            pred = seg.segment(rgb, key=stem)
+            res = seg.segment_result(rgb, key=stem)
             dt = time.perf_counter() - t0
+            pred = res.mask
             tp = int(np.count_nonzero(pred & gt))
             per_image.append({"image": stem, "size": f"{rgb.shape[1]}x{rgb.shape[0]}", "iou": mask_iou(pred, gt),
                               "recall": tp / max(int(gt.sum()), 1), "precision": tp / max(int(pred.sum()), 1),
                               "latency_ms": dt * 1e3, "pred_fraction": float(pred.mean()),
-                              "gt_fraction": float(gt.mean())})
+                              "gt_fraction": float(gt.mean()), "confidence": res.confidence})
             if overlays is not None:
                 from PIL import Image
 
@@ -117,8 +125,23 @@ def run_backend(label: str, name: str, kw: dict[str, Any], pairs: list, data: Pa
         sel = np.array([r["size"] == size for r in per_image])
         by_size[size] = {"n": int(sel.sum()), "mean_iou": float(ious[sel].mean()),
                          "latency_ms_median": float(np.median(lat[sel]))}
+    by_split: dict[str, Any] = {}
+    try:
+        from maqp.patch.paste import split_hand_photos
+
+        sp = split_hand_photos(data, SPLIT_TRAIN_FRACTION, SPLIT_SEED)
+        for part in ("train", "eval"):
+            stems = set(sp.part(part))
+            rows = [r for r in per_image if r["image"] in stems]
+            if rows:
+                by_split[part] = {"images": sorted(stems), "n": len(rows),
+                                  "mean_iou": float(np.mean([r["iou"] for r in rows])),
+                                  "mean_recall": float(np.mean([r["recall"] for r in rows])),
+                                  "mean_precision": float(np.mean([r["precision"] for r in rows]))}
+    except Exception as e:  # a folder without the split's layout: no split figures
+        print(f"note: no train/eval split figures ({e})", file=sys.stderr)
     return {
-        "backend": name, "options": kw, "n_images": len(per_image),
+        "backend": name, "resolved": resolved, "options": kw, "n_images": len(per_image), "by_split": by_split,
         "mean_iou": float(ious.mean()), "median_iou": float(np.median(ious)),
         "min_iou": float(ious.min()), "max_iou": float(ious.max()),
         "mean_recall": float(np.mean([r["recall"] for r in per_image])),
@@ -126,6 +149,57 @@ def run_backend(label: str, name: str, kw: dict[str, Any], pairs: list, data: Pa
         "latency_ms_median": float(np.median(lat)), "latency_ms_p90": float(np.percentile(lat, 90)),
         "by_size": by_size, "per_image": per_image,
     }
+
+
+def load_rgbd_frames(folder: Path, depth_scale: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``(name, rgb, depth metres)`` of every ``*-color.png`` / ``*-depth.png`` (z16) pair under ``folder``."""
+    from PIL import Image
+
+    frames = []
+    for c in sorted(folder.rglob("*-color.png")):
+        d = c.with_name(c.name.replace("-color", "-depth"))
+        if d.is_file():
+            with Image.open(c) as ci, Image.open(d) as di:
+                frames.append((str(c.relative_to(folder)), np.ascontiguousarray(np.asarray(ci.convert("RGB"))),
+                               np.asarray(di).astype(np.float32) * depth_scale))
+    if not frames:
+        sys.exit(f"error: no *-color.png / *-depth.png pairs under {folder}")
+    return frames
+
+
+def backend_no_hand(name: str, kw: dict[str, Any], frames: list, warmup: int) -> dict[str, Any]:
+    """One backend on hand-free RGB-D frames, run as a stream (temporal tracking on, frames in order per
+    folder, reset between folders): the fraction of the frame marked hand (every marked pixel is a false
+    positive), with and without the depth map."""
+    from maqp.safety.segmentation import create_segmenter
+
+    out: dict[str, Any] = {}
+    seg = create_segmenter(name, **kw)
+    try:
+        for label, use_d in (("rgbd", True), ("rgb_only", False)):
+            for _ in range(warmup):
+                seg.reset()
+                seg.segment(frames[0][1], frames[0][2] if use_d else None)
+            seg.reset()
+            fr, lat, conf = [], [], []
+            folder = None
+            for fname, rgb, depth in frames:
+                if Path(fname).parent != folder:
+                    folder = Path(fname).parent
+                    seg.reset()
+                t0 = time.perf_counter()
+                r = seg.segment_result(rgb, depth if use_d else None)
+                lat.append((time.perf_counter() - t0) * 1e3)
+                fr.append(float(r.mask.mean()))
+                conf.append(r.confidence)
+            out[label] = {"mean_false_positive_fraction": float(np.mean(fr)),
+                          "max_false_positive_fraction": float(np.max(fr)),
+                          "latency_ms_median": float(np.median(lat)),
+                          "per_frame": [{"frame": f[0], "fraction": x, "confidence": c}
+                                        for f, x, c in zip(frames, fr, conf)]}
+    finally:
+        seg.close()
+    return out
 
 
 def no_hand_rgbd(folder: Path, depth_scale: float, warmup: int) -> dict[str, Any]:
@@ -160,6 +234,53 @@ def no_hand_rgbd(folder: Path, depth_scale: float, warmup: int) -> dict[str, Any
                       float(np.max(fr)), "latency_ms_median": float(np.median(lat))}
         print(f"no-hand RGB-D {label:18s} marked {np.mean(fr):.4f} of each frame on average (max {np.max(fr):.4f}),"
               f" latency median {np.median(lat):.1f} ms", file=sys.stderr)
+    return out
+
+
+def synthetic_scenes(num: int, seed: int, clutter: bool) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(name, rgb, sensor depth with holes, exact hand+arm mask)`` of ``num`` synthetic scenes with a hand
+    (:func:`maqp.data.synth.scene.render_scene`, ``hands='always'``), scene seeds ``scene_seed(seed, i)``."""
+    from maqp.data.synth.scene import SyntheticConfig, render_scene, scene_seed
+
+    cfg = SyntheticConfig(objects=(3, 10) if clutter else (1, 1), hands="always", seed=int(seed))
+    out = []
+    for i in range(int(num)):
+        sc = render_scene(scene_seed(int(seed), i), cfg)
+        out.append((f"scene{i:05d}", sc.rgb, sc.depth, sc.hand_mask.astype(bool)))
+    return out
+
+
+def backend_synthetic(name: str, kw: dict[str, Any], scenes: list, warmup: int) -> dict[str, Any]:
+    """Recall / precision / IoU of one backend on synthetic scenes, with the sensor depth and RGB only."""
+    from maqp.safety.segmentation import create_segmenter, mask_iou
+
+    out: dict[str, Any] = {"n_scenes": len(scenes)}
+    seg = create_segmenter(name, **kw)
+    try:
+        for label, use_d in (("rgbd", True), ("rgb_only", False)):
+            for _ in range(warmup):
+                seg.reset()
+                seg.segment(scenes[0][1], scenes[0][2] if use_d else None)
+            rows = []
+            for sname, rgb, depth, gt in scenes:
+                seg.reset()
+                t0 = time.perf_counter()
+                r = seg.segment_result(rgb, depth if use_d else None)
+                dt = (time.perf_counter() - t0) * 1e3
+                tp = int(np.count_nonzero(r.mask & gt))
+                rows.append({"scene": sname, "recall": tp / max(int(gt.sum()), 1),
+                             "precision": tp / max(int(r.mask.sum()), 1), "iou": mask_iou(r.mask, gt),
+                             "latency_ms": dt, "confidence": r.confidence})
+            out[label] = {"mean_recall": float(np.mean([x["recall"] for x in rows])),
+                          "min_recall": float(np.min([x["recall"] for x in rows])),
+                          "mean_precision": float(np.mean([x["precision"] for x in rows])),
+                          "mean_iou": float(np.mean([x["iou"] for x in rows])),
+                          "latency_ms_median": float(np.median([x["latency_ms"] for x in rows])),
+                          "per_scene": rows}
+            print(f"synthetic {name} {label}: recall {out[label]['mean_recall']:.3f} (min "
+                  f"{out[label]['min_recall']:.3f}), IoU {out[label]['mean_iou']:.3f}", file=sys.stderr)
+    finally:
+        seg.close()
     return out
 
 
@@ -241,6 +362,13 @@ def main(argv: list[str] | None = None) -> int:
                     "false-positive fraction of the classical backend with and without the depth gate")
     ap.add_argument("--make-demo-onnx", type=Path, help="write a trivial red-channel ONNX model here first (needs "
                     "the onnx package); use it with onnx:model_path=PATH to time the backend's overhead")
+    ap.add_argument("--no-hand-backends", action="store_true",
+                    help="with --no-hand-rgbd and --data: also run every --backends spec on the hand-free frames")
+    ap.add_argument("--synthetic", type=int, default=0, help="also measure every --backends spec on this many "
+                    "synthetic hand scenes (exact hand+arm masks, sensor depth with holes)")
+    ap.add_argument("--synthetic-seed", type=int, default=17, help="base seed of the synthetic scenes (held out: "
+                    "nothing in the segmenters was tuned on synthetic scenes)")
+    ap.add_argument("--synthetic-clutter", action="store_true", help="3-10 objects per synthetic scene")
     ap.add_argument("--depth-scale", type=float, default=0.001, help="metres per z16 unit (RealSense D4xx: 0.001)")
     args = ap.parse_args(argv)
     if args.table:
@@ -260,6 +388,13 @@ def main(argv: list[str] | None = None) -> int:
     for spec in (args.backends if pairs else []):
         label, name, kw = parse_spec(spec)
         r = run_backend(label, name, kw, pairs, args.data, args.warmup, args.overlays)
+        if args.synthetic > 0 and name != "mask":
+            r["synthetic"] = backend_synthetic(name, kw, synthetic_scenes(args.synthetic, args.synthetic_seed,
+                                                                          args.synthetic_clutter), args.warmup)
+            r["synthetic"].update({"seed": args.synthetic_seed, "clutter": bool(args.synthetic_clutter)})
+        if args.no_hand_backends and args.no_hand_rgbd is not None and name != "mask":
+            r["no_hand_rgbd"] = backend_no_hand(name, kw, load_rgbd_frames(args.no_hand_rgbd, args.depth_scale),
+                                                args.warmup)
         r["environment"] = environment()
         r["command"] = command
         results["backends"][label] = r

@@ -460,7 +460,7 @@ def test_landmarks_partly_outside_frame_are_clipped():
 
 
 def test_registry_names_and_errors():
-    assert list_segmenters() == ["classical", "mediapipe", "onnx", "mask", "none"]
+    assert list_segmenters() == ["fused", "classical", "mediapipe", "onnx", "mask", "none"]
     assert isinstance(create_segmenter("Classical"), ClassicalSegmenter)
     assert isinstance(create_segmenter("none"), EmptySegmenter)
     with pytest.raises(SegmentationConfigError, match="classical, mediapipe, onnx, mask, none") as ei:

@@ -8,10 +8,14 @@ from typing import Any
 
 from maqp.safety.segmentation.base import HandSegmenter, SegmentationConfigError
 
-__all__ = ["create_segmenter", "list_segmenters", "SEGMENTERS"]
+__all__ = ["create_segmenter", "list_segmenters", "SEGMENTERS", "DEFAULT_SEGMENTER"]
+
+#: what ``create_segmenter('default')`` (and ``--segmenter default``) builds.
+DEFAULT_SEGMENTER = "fused"
 
 #: registry name -> (module, class, optional extra or None). Read-only.
 SEGMENTERS: MappingProxyType[str, tuple[str, str, str | None]] = MappingProxyType({
+    "fused": ("maqp.safety.segmentation.fused", "FusedSegmenter", None),
     "classical": ("maqp.safety.segmentation.classical", "ClassicalSegmenter", None),
     "mediapipe": ("maqp.safety.segmentation.mediapipe_backend", "MediapipeSegmenter", "mediapipe"),
     "onnx": ("maqp.safety.segmentation.onnx_backend", "OnnxSegmenter", "onnx"),
@@ -21,7 +25,8 @@ SEGMENTERS: MappingProxyType[str, tuple[str, str, str | None]] = MappingProxyTyp
 
 
 def list_segmenters() -> list[str]:
-    """Registered backend names: ``classical``, ``mediapipe``, ``onnx``, ``mask``, ``none``."""
+    """Registered backend names: ``fused``, ``classical``, ``mediapipe``, ``onnx``, ``mask``, ``none`` (plus the
+    alias ``default`` = :data:`DEFAULT_SEGMENTER`)."""
     return list(SEGMENTERS)
 
 
@@ -37,9 +42,11 @@ def create_segmenter(name: str, **kwargs: Any) -> HandSegmenter:
             install, e.g. ``pip install 'maqp[mediapipe]'``).
     """
     key = str(name).strip().lower()
+    if key == "default":
+        key = DEFAULT_SEGMENTER
     if key not in SEGMENTERS:
         raise SegmentationConfigError(
-            f"unknown hand segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}")
+            f"unknown hand segmenter {name!r}; choose default or one of {', '.join(SEGMENTERS)}")
     module, cls_name, _extra = SEGMENTERS[key]
     cls = getattr(importlib.import_module(module), cls_name)
     try:
