@@ -105,35 +105,26 @@ def register(app: typer.Typer) -> None:
 
             from maqp.adapt import GLMBSConfig
             from maqp.experiments.safety_eval import SafetyEvalConfig, render_example, run_safety_eval
-            from maqp.patch import check_patch_for_network, load_patch
-            from maqp.weights import load_model
+            from maqp.loading import load_network, load_patch
             from maqp.weights.io import sha256_file
 
             D.apply_threads(threads)
             seed = D.hand_seed(dataset, seed)
-            from maqp.zoo import resolve_zoo_spec
 
             if dataset == "synthetic" and seed == D.ZOO_TRAIN_SEED and str(weights).startswith("zoo:"):
                 typer.echo(f"warning: --seed {seed} is the seed of the zoo models' training scenes (these frames are "
                            f"training scenes with a hand added); the held-out default is {D.HELDOUT_SEED_HANDS}",
                            err=True)
-            weights = resolve_zoo_spec(weights)  # 'zoo:NAME' → the bundled / on-demand file
-            model = load_model(weights, arch=arch)
+            net = load_network(weights, arch=arch)  # 'zoo:NAME' → the bundled / on-demand file
+            weights, model = net.path, net.model
             size = int(input_size or model.config.input_size)
-            sha = None if allow_other_network else sha256_file(weights)
-            # an exported zoo file (e.g. float16) is still the network its patch was trained on: compare the
-            # training run's SHA-256 and the tensor digest too, as maqp demo / drd do
-            from maqp.experiments.demo import weights_identity
-
-            ident = None if allow_other_network else weights_identity(weights, model)
             patches = {}
             for key, path in (("rgbd", patch), ("rgb", rgb_patch)):
                 if path is None:
                     continue
-                p = load_patch(path)
-                check_patch_for_network(p, size, model.config.in_channels, arch=model.config.name,
-                                        weights_sha256=sha, allow_other_network=allow_other_network,
-                                        source=str(path), weights_identity=ident)
+                # an exported zoo file (e.g. float16) is still the network its patch was trained on: the loader
+                # compares the training run's SHA-256 and the tensor digest too
+                p = load_patch(path, net, input_size=size, allow_other_network=allow_other_network, source=str(path))
                 if key == "rgb" and p.modalities != "rgb":
                     typer.echo(f"note: {path} pastes {p.modalities!r}; the rgb_patch row uses its RGB part only",
                                err=True)
