@@ -42,7 +42,7 @@ from torch.utils.data import Dataset
 
 from maqp.errors import ConfigError, DataError
 from maqp.patch.evaluate import EvalConfig, evaluate_patch, freeze, stack_inputs
-from maqp.patch.loss import AQPLossConfig, aqp_loss
+from maqp.patch.loss import AQPLossConfig, aqp_loss, total_variation
 from maqp.patch.paste import (
     MASK_SOURCES,
     HandMaskConfig,
@@ -277,6 +277,7 @@ def train_patch(
     log: Callable[[str], None] | None = print,
     train_copies: int = 1,
     display: Any = None,
+    ddp: Any = None,
 ) -> PatchTrainResult:
     """Train an HDPOS patch pair for ``model`` (frozen in place: ``eval()``, no parameter grads).
 
@@ -288,8 +289,12 @@ def train_patch(
     Progress (``progress``; or the caller's :class:`maqp.progress.Progress` ``display``) covers the steps and the
     per-epoch evaluation. Ctrl-C (SIGINT, main thread): the current step (and its epoch-end evaluation) finishes,
     its checkpoint is written and the result has ``interrupted=True``; a second Ctrl-C exits at once.
+    ``ddp``: a :class:`maqp.patch.distributed.PatchDDP` under torchrun (each rank runs the network on its share
+    of every global batch, the patch gradient is all-reduced; only rank 0 writes and evaluates).
     """
     cfg = config or PatchTrainConfig()
+    if ddp is not None:
+        ddp.check(cfg)
     say = log or (lambda s: None)
     x_train = stack_inputs(train_data, "the training split", copies=train_copies)
     x_test = stack_inputs(test_data, "the test split") if test_data is not None else None
@@ -344,10 +349,13 @@ def train_patch(
         say(f"{out}: already trained for {cfg.total_steps} steps")
         return PatchTrainResult(patch.detach(), history, out, start_step, train_wall, start_step)
 
-    tb = _open_tb(out, start_step) if (out is not None and cfg.tensorboard) else None
+    wout = out if ddp is None or ddp.is_main else None  # under torchrun only rank 0 writes and evaluates
+    if wout is None:
+        x_test = None
+    tb = _open_tb(wout, start_step) if (wout is not None and cfg.tensorboard) else None
 
     def checkpoint(step: int) -> None:
-        if out is None:
+        if wout is None:
             return
         meta = _sidecar(cfg, network, data, history, step, train_wall)
         save_patch(out / "patch.safetensors", patch.detach(), meta)
@@ -386,11 +394,20 @@ def train_patch(
             gen = step_generator(step, cfg.seed)
             pl = sample_placement(len(idx), size, patch.size, cfg.min_scale, cfg.max_scale, gen)
             x_adv, m = reveal_batch(xb, patch, pl, cfg, bank, gen, depth_channel)
+            if ddp is not None:  # this rank's share of the global batch (maqp.patch.distributed)
+                x_adv, m = ddp.local(x_adv), ddp.local(m)
             out_maps = model(x_adv)
             q = out_maps[0] if isinstance(out_maps, (tuple, list)) else out_maps["pos"]
-            loss, parts = aqp_loss(q, m, tv_tensor(patch), cfg.loss)
+            tvt = tv_tensor(patch)
+            loss, parts = aqp_loss(q, m, tvt, cfg.loss)
+            if ddp is not None:
+                tv_term = cfg.loss.gamma_tv * total_variation(tvt).clamp_min(cfg.loss.tv_floor)
+                loss = ddp.local_loss(loss, tv_term, m.shape[0], len(idx))
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            if ddp is not None:
+                ddp.all_reduce_grads(patch.trained())
+                parts = ddp.reduce_parts(parts, m.shape[0], len(idx))
             opt.step()
             patch.clamp_()
             if not math.isfinite(parts["loss"]):
@@ -427,16 +444,16 @@ def train_patch(
                 history.append(row)
                 bar.epoch(row)
                 checkpoint(step)
-                if out is not None:
-                    _write_csv(out / "log.csv", history)
-                    save_previews(patch.detach(), out)
+                if wout is not None:
+                    _write_csv(wout / "log.csv", history)
+                    save_previews(patch.detach(), wout)
                 t_epoch0 = time.perf_counter()
                 steps_this_epoch = 0
                 saved = step
             elif cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
                 checkpoint(step)
                 saved = step
-            if interrupt.requested:
+            if (interrupt.requested if ddp is None else ddp.any(interrupt.requested)):
                 if saved != step:
                     checkpoint(step)
                 interrupted = True
