@@ -84,34 +84,22 @@ def register(app: typer.Typer) -> None:
             import torch
 
             from maqp.experiments.drd import DRDConfig, run_drd, write_outputs
-            from maqp.patch import check_patch_for_network, load_patch
+            from maqp.loading import load_network, load_patch
             from maqp.sim import import_mujoco
-            from maqp.weights import load_model
             from maqp.weights.io import sha256_file
 
             import_mujoco()  # the install hint before anything slow
             if threads is not None:
                 torch.set_num_threads(int(threads))
-            model = load_model(weights, arch=arch).to(device)
+            net = load_network(weights, arch=arch)  # 'zoo:NAME' → the bundled / on-demand file
+            model = net.model.to(device)
             size = int(input_size or model.config.input_size)
-            try:
-                from maqp.zoo import resolve_zoo_spec
-
-                wpath = resolve_zoo_spec(weights)
-            except ImportError:  # pragma: no cover - no zoo package
-                wpath = Path(weights)
-            w_sha = sha256_file(wpath) if wpath.is_file() else None
+            w_sha = sha256_file(net.path)
             prots = tuple(p.strip() for p in protections.split(",") if p.strip())
             pp = None
             if patch is not None:
-                pp = load_patch(patch)
-                from maqp.experiments.demo import weights_identity
-
-                ident = weights_identity(wpath, model) if wpath.is_file() else None
-                check_patch_for_network(pp, size, model.config.in_channels, arch=model.config.name,
-                                        weights_sha256=None if allow_other_network else w_sha,
-                                        allow_other_network=allow_other_network, source=str(patch),
-                                        weights_identity=ident)
+                pp = load_patch(patch, net, input_size=size, allow_other_network=allow_other_network,
+                                source=str(patch))
             pipeline: dict = {}
             if input_size is not None:
                 pipeline["input_size"] = int(input_size)
