@@ -9,6 +9,7 @@ from typing import Any, Optional
 
 import typer
 
+from maqp.cli import defaults as D
 from maqp.cli._common import MaqpError, fail, print_json
 
 STAGE_LABELS = {
@@ -20,37 +21,19 @@ STAGE_LABELS = {
 }
 
 
-class _RichProgress:
-    """A rich progress display on stderr, one bar per demo stage (``progress(stage, done, total)``)."""
+def _stages(display: Any) -> Any:
+    """``progress(stage, done, total)`` of :func:`maqp.experiments.demo.demo` driving ``display`` (a phase per
+    stage, named by :data:`STAGE_LABELS`)."""
+    from maqp.progress import phase_callback
 
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self.tasks: dict[str, Any] = {}
-        self.bar: Any = None
-        if enabled:
-            from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    cb = phase_callback(display)
+    display.start("preparing", None, info="loading torch, the network, the patch and the scenes")
 
-            self.bar = Progress(TextColumn("{task.description:<34}"), BarColumn(), MofNCompleteColumn(),
-                                TimeElapsedColumn(), console=Console(stderr=True), transient=False)
+    def stage(name: str, done: int, total: Optional[int]) -> None:
+        display.finish("preparing")
+        cb(STAGE_LABELS.get(name, name), done, total)
 
-    def __enter__(self) -> "_RichProgress":
-        if self.bar is not None:
-            self.bar.start()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-
-    def __call__(self, stage: str, done: int, total: Optional[int]) -> None:
-        if self.bar is None:
-            return
-        task = self.tasks.get(stage)
-        if task is None:
-            task = self.bar.add_task(STAGE_LABELS.get(stage, stage), total=total)
-            self.tasks[stage] = task
-        self.bar.update(task, completed=done, total=total)
+    return stage
 
 
 def _print_summary(res: Any, out: Path) -> None:
@@ -104,21 +87,18 @@ def register(app: typer.Typer) -> None:
         qacc_positions: int = typer.Option(1, "--qacc-positions", min=1, help="Seeded positions per scale."),
         figure_scenes: int = typer.Option(3, "--figure-scenes", min=0, max=8, help="Hand scenes in fig_quality."),
         seed: Optional[int] = typer.Option(None, "--seed", min=0,
-                                           help="Held-out hand-free synthetic scene seed (default: the zoo's "
-                                                "held-out 1001)."),
-        hand_seed: Optional[int] = typer.Option(None, "--hand-seed", min=0,
-                                                help="Seed of the scenes with a hand (default: the zoo's held-out "
-                                                     "1003) / Cornell hand-composite seed."),
+                                           help=f"Held-out hand-free synthetic scene seed (default: the zoo's "
+                                                f"held-out {D.HELDOUT_SEED_SINGLE}; {D.ZOO_TRAIN_SEED}, the zoo's "
+                                                f"training seed, is refused)."),
+        hand_seed: Optional[int] = typer.Option(None, "--hand-seed", min=0, help=D.HAND_SEED_HELP),
         width_decode: Optional[str] = typer.Option(None, "--width-decode",
                                                    help="reference (x150, the public code) | consistent (inverts "
                                                         "the trained width normaliser); default: consistent for a "
                                                         "zoo model, reference for --weights."),
         out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Report folder."),
-        threads: int = typer.Option(0, "--threads", min=0,
-                                    help="torch CPU threads (0: the free cores now, from the load average; 1 on a "
-                                         "busy 2-core machine)."),
+        threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
         device: str = typer.Option("cpu", "--device", help="torch device."),
-        progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress display on stderr."),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),
         as_json: bool = typer.Option(False, "--json", help="Print the headline numbers as one JSON object."),
     ) -> None:
         """The main job, offline: a bundled zoo model on built-in synthetic scenes — O-ACC, Q-ACC of its bundled
@@ -138,8 +118,10 @@ def register(app: typer.Typer) -> None:
                 seed=seed, hand_seed=hand_seed, width_decode=width_decode, threads=threads, device=device)
             argv = sys.argv if sys.argv and Path(sys.argv[0]).name == "maqp" else ["maqp", "demo", "(API)"]
             command = " ".join(shlex.quote(a) for a in ["maqp", *argv[1:]])
-            with _RichProgress(progress and not as_json) as bar:
-                res = demo(cfg, out, progress=bar, command=command)
+            from maqp.progress import Progress
+
+            with Progress.for_cli(progress, as_json) as display:
+                res = demo(cfg, out, progress=_stages(display), command=command)
         except MaqpError as e:
             fail(str(e))
         if as_json:

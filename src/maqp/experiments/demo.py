@@ -183,6 +183,10 @@ class DemoConfig:
         if self.dataset == "cornell":
             if self.root is None:
                 raise ConfigError("--dataset cornell needs --root DIR (the Cornell folder with 01/ .. 10/)")
+            if not Path(self.root).is_dir():  # the first thing wrong is said first (not a --hands search in it)
+                raise ConfigError(f"--root {self.root}: no such folder (the Cornell dataset, with 01/ .. 10/)")
+            if self.hands is not None and not Path(self.hands).is_dir():
+                raise ConfigError(f"--hands {self.hands}: no such folder (hand photos: images/ + masks/)")
             if self.hands is None:
                 found = default_hands_dir(self.root)
                 if found is None:
