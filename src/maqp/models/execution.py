@@ -218,7 +218,9 @@ def probe_execution(model: nn.Module, input_shape: Sequence[int], *, candidates:
     device = p.device if p is not None else torch.device("cpu")
     g = torch.Generator().manual_seed(0)
     x = (torch.rand(tuple(input_shape), generator=g) - 0.5).to(device)  # the normalised range, ~[-0.5, 0.5]
+    real_time = measure is None
     measure = measure or (lambda name, fn: _timed(fn))
+    first_s: dict[str, float] = {}
     say = progress or (lambda msg: None)
 
     runs: dict[str, Callable[[], tuple[torch.Tensor, ...]]] = {}
@@ -229,10 +231,17 @@ def probe_execution(model: nn.Module, input_shape: Sequence[int], *, candidates:
         try:
             say(f"probe: preparing {n}")
             fn = _runner(model, _SPECS[n], x)
+            t = time.perf_counter()
             outs = fn()  # first call: compiles, allocates; also the outputs checked below
-            for _ in range(max(warmup - 1, 0)):
-                fn()
-            first_ms[n] = 1000.0 * float(measure(n, fn))  # one timed call before the rounds
+            untimed = time.perf_counter() - t
+            if real_time and n != "fp32" and not _SPECS[n].compile and untimed > slow_cutoff * 3 * first_s["fp32"]:
+                # hopeless already on the first call (bf16 emulated on AVX2): one call is all it costs
+                first_ms[n] = 1000.0 * untimed
+            else:
+                for _ in range(max(warmup - 1, 0)):
+                    fn()
+                first_ms[n] = 1000.0 * float(measure(n, fn))  # one timed call before the rounds
+            first_s.setdefault(n, untimed)
         except Exception as e:  # noqa: BLE001 - a variant that cannot run here is reported, never chosen
             if n == "fp32":
                 raise
@@ -242,7 +251,7 @@ def probe_execution(model: nn.Module, input_shape: Sequence[int], *, candidates:
             # far slower than fp32 on its first timed call (bf16 emulated on an AVX2 CPU: 10-30x): it cannot win,
             # and timing it for every round would make the probe take minutes
             res[n] = {"max_abs_err": None, "ok": False, "times_ms": [first_ms[n]], "dropped":
-                      f"slower than {slow_cutoff:g}x fp32 NCHW on its first timed call; not timed further"}
+                      f"slower than {slow_cutoff:g}x fp32 NCHW on its first call(s); not timed further, outputs not compared"}
             continue
         if n == "fp32":
             ref = outs
