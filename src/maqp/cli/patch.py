@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -234,9 +235,14 @@ def register(app: typer.Typer) -> None:
 
         Progress covers loading, the steps, every per-epoch evaluation and the final one (sizes shown as they
         start). Ctrl-C stops cleanly: the current step (and an evaluation under way) finishes, the checkpoint is
-        saved and the command that resumes is printed (exit 130); a second Ctrl-C exits at once."""
+        saved and the command that resumes is printed (exit 130); a second Ctrl-C exits at once.
+
+        Data-parallel: torchrun --nproc-per-node N -m maqp.cli.main patch train ... (gloo on CPU): each process
+        runs its share of every batch, the patch gradient is all-reduced (maqp.patch.distributed); rank 0 writes."""
         from maqp.progress import Progress
 
+        if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1 and int(os.environ.get("RANK", "0") or 0) > 0:
+            progress = False  # torchrun: only rank 0 reports
         display = Progress.for_cli(progress, as_json)
         display.start("preparing", None, info="loading torch, the network and the data")
         try:
@@ -284,8 +290,18 @@ def register(app: typer.Typer) -> None:
             if channels_last:
                 x_tr = x_tr.contiguous(memory_format=torch.channels_last)
             display.finish("preparing")
-            res = train_patch(model, x_tr, x_te, cfg, out_dir=out, resume=resume, network=ident, data=data,
-                              progress=progress, log=display.log, display=display)
+            from maqp.patch.distributed import PatchDDP
+
+            ddp = PatchDDP.from_env("cpu")  # None unless torchrun started this process with WORLD_SIZE > 1
+            try:
+                res = train_patch(model, x_tr, x_te, cfg, out_dir=out, resume=resume, network=ident, data=data,
+                                  progress=progress, log=display.log if ddp is None or ddp.is_main else None,
+                                  display=display, ddp=ddp)
+            finally:
+                if ddp is not None:
+                    ddp.close()
+            if ddp is not None and not ddp.is_main:
+                return  # rank 0 evaluates, writes and reports
             summary: dict[str, Any] = {
                 "out": str(out), "steps": res.steps, "resumed_from": res.resumed_from,
                 "train_wall_s": res.train_wall_s, "threads": torch.get_num_threads(),
