@@ -31,7 +31,8 @@ from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, prepar
 
 logger = logging.getLogger(__name__)
 
-SEGMENTER_HELP = "classical | mediapipe | onnx:MODEL.onnx | mask:DIR | none | gt (synthetic ground truth)"
+SEGMENTER_HELP = ("default (= fused) | fused | classical | mediapipe | onnx:MODEL.onnx | mask:DIR | none | gt "
+                  "(synthetic ground truth)")
 
 
 def _pair(text: str, name: str) -> tuple[float, float]:
@@ -141,7 +142,7 @@ def register(app: typer.Typer) -> None:
                                        help="Reuse a non-empty --out: remove an earlier run's files there first."),
         arch: Optional[str] = typer.Option(None, "--arch", "-a", help="Architecture (default: from the weights)."),
         patch: Optional[Path] = typer.Option(None, "--patch", "-p", help="Patch pair (folder or .safetensors)."),
-        segmenter: str = typer.Option("classical", "--segmenter", help=SEGMENTER_HELP),
+        segmenter: str = typer.Option("default", "--segmenter", help=SEGMENTER_HELP),
         protection: str = typer.Option("maqp", "--protection",
                                        help="maqp (patch + GLMBS + zeroing) | patch | zero | none"),
         max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Stop after N frames."),
@@ -214,33 +215,22 @@ def register(app: typer.Typer) -> None:
 
             from maqp.adapt import GLMBSConfig
             from maqp.errors import ConfigError
-            from maqp.patch import check_patch_for_network, load_patch, sha256_file
+            from maqp.loading import load_network, load_patch
             from maqp.safety.pipeline import SafeGraspConfig, SafeGraspPipeline
             from maqp.safety.sources import create_source
-            from maqp.weights import load_model
 
             if threads > 0:
                 torch.set_num_threads(threads)
-            from maqp.zoo import resolve_zoo_spec
-
-            weights = resolve_zoo_spec(weights)  # 'zoo:NAME' → the bundled / on-demand file
-            if not weights.is_file():
-                raise MaqpError(f"--weights: no such file {weights}")
+            net = load_network(weights, arch=arch)  # 'zoo:NAME' → the bundled / on-demand file
+            weights, model = net.path, net.model
             check_output_dir(Path(out), "--out", overwrite, "an earlier run")  # before any slow work
             if protection in ("maqp", "patch") and patch is None:
                 raise ConfigError(f"--protection {protection} needs --patch DIR (a patch pair trained with "
                                   "'maqp patch train'); use --protection zero for hand zeroing alone")
-            model = load_model(weights, arch=arch)
             execution = _choose_execution(model, precision, channels_last, autocast, device, probe_compile, reprobe)
             pp = None
             if patch is not None and protection in ("maqp", "patch"):
-                pp = load_patch(patch)
-                from maqp.experiments.demo import weights_identity
-
-                check_patch_for_network(pp, int(model.config.input_size), int(model.config.in_channels),
-                                        arch=model.config.name, weights_sha256=sha256_file(weights),
-                                        allow_other_network=allow_other_network, source=f"--patch {patch}",
-                                        weights_identity=weights_identity(weights, model))
+                pp = load_patch(patch, net, allow_other_network=allow_other_network, source=f"--patch {patch}")
             elif patch is not None:
                 typer.echo(f"note: --patch is not used with --protection {protection}", err=True)
             seg, gt = (None, None) if segmenter.strip().lower() == "none" and protection == "none" else \
