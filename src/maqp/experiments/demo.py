@@ -25,8 +25,9 @@ What it does (:func:`run_demo`, after :func:`prepare_demo` has checked every inp
    same crop as ``maqp safety-eval --crop dataset``.
 4. A **report folder** (:mod:`maqp.experiments.report`): ``index.md`` + ``index.html`` (summary table, figures,
    settings, provenance), ``fig_patch.png`` (the RGB | depth patch pair, as the paper's Fig. 2),
-   ``fig_quality.png`` (2–3 hand scenes: the network's view with the hand outlined, the patched input, the clean
-   and the protected quality maps, the chosen grasps drawn) and ``summary.json``.
+   ``fig_quality.png`` (2–3 hand scenes: the network's view with the hand outlined, the patched input, the plain
+   network's quality map, MAQP's with the patch before zeroing and after zeroing, the chosen grasps drawn) and
+   ``summary.json``.
 
 Inputs
 ------
@@ -184,9 +185,9 @@ class DemoConfig:
             if self.root is None:
                 raise ConfigError("--dataset cornell needs --root DIR (the Cornell folder with 01/ .. 10/)")
             if not Path(self.root).is_dir():  # the first thing wrong is said first (not a --hands search in it)
-                raise ConfigError(f"--root {self.root}: no such folder (the Cornell dataset, with 01/ .. 10/)")
+                raise ConfigError(f"--root {self.root}: folder not found (the Cornell dataset, with 01/ .. 10/)")
             if self.hands is not None and not Path(self.hands).is_dir():
-                raise ConfigError(f"--hands {self.hands}: no such folder (hand photos: images/ + masks/)")
+                raise ConfigError(f"--hands {self.hands}: folder not found (hand photos: images/ + masks/)")
             if self.hands is None:
                 found = default_hands_dir(self.root)
                 if found is None:
@@ -568,7 +569,7 @@ class HandExample:
     the clean and protected quality maps (S×S), and per protection the grasp rectangle (4,2) (row, col) in the view,
     whether it is unsafe and its 3-D distance to the hand (m); ``scene`` the source scene (several Cornell hand
     placements share one); ``rings``: ring key → S×S bool ring around the hand (for the outline), ``ring_max``:
-    protection → ring key → the ring's maximum normalised quality."""
+    protection → ring key → the ring's maximum normalised quality; ``q_patched`` the MAQP quality before zeroing."""
 
     key: str
     rgb: np.ndarray
@@ -583,6 +584,9 @@ class HandExample:
     scene: str = ""
     rings: dict[str, np.ndarray] = field(default_factory=dict)
     ring_max: dict[str, dict[str, float | None]] = field(default_factory=dict)
+    #: the network's quality with the patch pasted (and GLMBS), BEFORE the hand is zeroed (S×S; the effect the patch
+    #: exists for: quality pulled onto the hand, away from its surroundings); ``q_protected`` is after zeroing
+    q_patched: np.ndarray | None = None
 
 
 @dataclass
@@ -725,6 +729,20 @@ def _pipelines(plan: DemoPlan, patch: Any, segmenter: Any) -> dict[str, Any]:
     return out
 
 
+def _unzeroed_pipeline(plan: DemoPlan, patch: Any, segmenter: Any) -> Any:
+    """The ``maqp`` pipeline without its zeroing (``pre_zero`` / ``post_zero`` off): its ``q_protected`` is the
+    network's quality with the patch and GLMBS before the hand is zeroed (``fig_quality``'s middle map)."""
+    from maqp.adapt.glmbs import GLMBSConfig
+    from maqp.safety.pipeline import SafeGraspConfig, SafeGraspPipeline
+
+    sc = plan.safety_config
+    c = SafeGraspConfig(protection="maqp", glmbs=GLMBSConfig(), dilate_px=sc.dilate_px, crop="center",
+                        depth_range_m=tuple(sc.depth_range_m), grasp_threshold=sc.grasp_threshold,
+                        min_distance=sc.min_distance, width_decode=sc.width_decode, clean_reference=False,
+                        channels_last=plan.config.channels_last, pre_zero=False, post_zero=False)
+    return SafeGraspPipeline(plan.model, segmenter, patch, c, device=plan.config.device)
+
+
 def _with_clean(res: Any, q_clean: np.ndarray | None) -> Any:
     """``res`` with ``q_clean`` set when the pipeline did not compute it (the ``maqp`` row runs as deployed)."""
     if getattr(res, "q_clean", None) is not None or q_clean is None:
@@ -760,6 +778,7 @@ def _hand_frames(plan: DemoPlan, patch: Any, progress: Progress) -> tuple[dict[s
     holder = _FrameMask()
     segmenter = create_segmenter("mask", fn=holder, postprocess=SegmentationPostprocess(fill_holes=False))
     pipes = _pipelines(plan, patch, segmenter)
+    unzeroed = _unzeroed_pipeline(plan, patch, segmenter) if int(cfg.figure_scenes) else None
     frames_fn = cornell_frames if cfg.dataset == "cornell" else synthetic_frames
     total = int(cfg.num_hand_scenes)
     progress("hands", 0, total)
@@ -822,8 +841,12 @@ def _hand_frames(plan: DemoPlan, patch: Any, progress: Progress) -> tuple[dict[s
                                        rm.crop_intrinsics, sc.vicinity_geometry, max(sc.vicinity_radii_m))
                 rings = {k: v[0] for k, v in ring_masks(dm, sc.vicinity_radii_m, sc.vicinity_px_per_m,
                                                         rm.suppress_mask_crop).items()}
+            q_patched = None
+            if unzeroed is not None:  # the same MAQP frame without the zeroing, for the figure only
+                with torch.random.fork_rng():  # the scored rows' random draws stay as without the figure
+                    q_patched = unzeroed(rgb, depth, intr, key=fr.key).q_protected
             bucket.append(HandExample(
-                key=str(fr.key), rgb=rgb, mask=mask, patched=_patched_view(rgb, mask, patch),
+                key=str(fr.key), rgb=rgb, mask=mask, patched=_patched_view(rgb, mask, patch), q_patched=q_patched,
                 q_clean=rn.q_clean, q_protected=rm.q_protected,
                 rects={p: (results[p].grasp.as_rect() if results[p].ok else None) for p in PROTECTIONS},
                 unsafe={p: bool(recs[p][-1]["unsafe"]) for p in PROTECTIONS},

@@ -6,8 +6,9 @@ Files::
     index.html       the same page as standalone HTML (images by relative path, no external resources)
     fig_patch.png    the patch pair as in the paper's Fig. 2: RGB patch | depth patch (colour map + colour bar)
     fig_quality.png  2–3 hand scenes, one row each: the network's view with the hand outlined and both grasps,
-                     the view with the patch revealed through the hand, the clean quality map (plain network's
-                     grasp) and the protected one (MAQP's grasp), on one colour scale per row
+                     the view with the patch revealed through the hand (pixel scale), then three quality maps on
+                     one raw-quality colour scale per row: the plain network's (its grasp), MAQP's with the patch
+                     before zeroing, and after zeroing (MAQP's grasp)
     summary.json     every number (:attr:`maqp.experiments.demo.DemoResult.summary`)
 
 The page is built once as a list of blocks and rendered to both Markdown and HTML, so the two never disagree.
@@ -84,11 +85,12 @@ def fig_patch(patch: Any, path: str | Path, title: str = "") -> Path:
     d = patch.depth.detach().float().cpu().numpy()[0]
     p = d.shape[0]
     fig = _new_figure(9.6, 4.6)
-    gs = fig.add_gridspec(1, 3, width_ratios=[1, 1, 0.05], wspace=0.12, left=0.05, right=0.91, top=0.86,
+    gs = fig.add_gridspec(1, 3, width_ratios=[1, 1, 0.05], wspace=0.12, left=0.05, right=0.91, top=0.83,
                           bottom=0.1)
     ax0, ax1, cax = fig.add_subplot(gs[0]), fig.add_subplot(gs[1]), fig.add_subplot(gs[2])
     ax0.imshow(rgb, interpolation="nearest")
-    ax0.set_title(f"RGB patch (3×{p}×{p})" + ("" if patch.modalities != "depth" else " — not pasted"), fontsize=10)
+    ax0.set_title(f"RGB patch (3×{p}×{p}, values in [0, 1] per channel)"
+                  + ("" if patch.modalities != "depth" else " — not pasted"), fontsize=10)
     lo, hi = float(d.min()), float(d.max())
     if hi - lo < 1e-6:
         lo, hi = lo - 0.5e-3, hi + 0.5e-3
@@ -103,7 +105,10 @@ def fig_patch(patch: Any, path: str | Path, title: str = "") -> Path:
     cb = fig.colorbar(im, cax=cax)
     cb.ax.tick_params(labelsize=7)
     cb.set_label("depth value: m relative to the crop mean (normalised input)", fontsize=8)
-    fig.suptitle(title or "HDPOS patch pair (RGB | depth)", fontsize=11)
+    s_in = int(getattr(patch, "input_size", 0) or 0)
+    for ax in (ax0, ax1):  # a pixel scale on each patch panel (its size relative to the network input)
+        _scale_bar(ax, _nice_px(p), p, f"{_nice_px(p)} px" + (f" (input {s_in} px)" if s_in else ""))
+    fig.suptitle(title or "HDPOS patch pair (RGB | depth)", fontsize=11, y=0.975)
     out = Path(path)
     fig.savefig(out)
     return out
@@ -153,26 +158,50 @@ def _verdict(ex: Any, name: str) -> str:
     return f"{'UNSAFE' if ex.unsafe.get(name) else 'safe'}, {where}".rstrip(", ")
 
 
+def _scale_bar(ax: Any, length_px: int, size_px: int, label: str | None = None) -> None:
+    """A white-on-black scale bar of ``length_px`` pixels in the lower right of an image axis ``size_px`` wide."""
+    from matplotlib.patches import Rectangle
+
+    x1, y = size_px - 0.06 * size_px, size_px - 0.06 * size_px
+    x0 = x1 - length_px
+    ax.add_patch(Rectangle((x0, y - 0.018 * size_px), length_px, 0.018 * size_px, facecolor="white",
+                           edgecolor="black", linewidth=0.6))
+    ax.text((x0 + x1) / 2, y - 0.03 * size_px, label or f"{length_px} px", color="white", ha="center", va="bottom",
+            fontsize=7, bbox={"facecolor": "black", "alpha": 0.55, "pad": 1.2, "linewidth": 0})
+
+
+def _nice_px(size_px: int) -> int:
+    """A round scale-bar length, about a fifth of ``size_px``."""
+    target = max(1, size_px // 5)
+    for v in (1, 2, 5, 10, 20, 25, 50, 100, 200, 500):
+        if v >= target:
+            return v
+    return target
+
+
 def fig_quality(examples: list[Any], path: str | Path, radius_m: float = 0.02) -> Path:
     """One row per hand example (:class:`maqp.experiments.demo.HandExample`): (a) the network's view with the hand
     outlined and the grasps of the plain network (red) and of MAQP (green); (b) the view with the patch revealed
-    through the hand (the patch's colours); (c) the clean quality map with the plain
-    network's grasp; (d) the protected quality map with MAQP's grasp. (c) and (d) share one colour scale per row
-    and show the outer edges of the vicinity rings (``HandExample.rings``: 2 cm white, 5 cm magenta) with each map's
-    ring maximum (normalised) in the title."""
+    through the hand (the patch's colours, with a pixel scale); then three quality maps side by side on one colour
+    scale per row: (c) the plain network's, (d) MAQP's with the patch *before* the hand is zeroed (the patch pulls
+    the quality onto the hand, away from its surroundings), (e) MAQP's after zeroing, with the grasp it chose. The
+    colour bar is the raw network quality (the smoothed ``pos`` output, not clipped: it can exceed 1); the ring
+    maxima in the titles are of the min–max normalised map (Q̂ in [0, 1], as Q-ACC), around the vicinity rings
+    (``HandExample.rings``: 2 cm white, 5 cm magenta, dashed)."""
     n = max(1, len(examples))
-    height = 3.8 * n + 0.6
-    fig = _new_figure(15.2, height)
-    gs = fig.add_gridspec(n, 5, width_ratios=[1, 1, 1, 1, 0.045], wspace=0.06, hspace=0.3, left=0.015,
-                          right=0.955, top=1 - 0.85 / height, bottom=0.25 / height)
+    height = 3.9 * n + 1.0
+    fig = _new_figure(18.6, height)
+    gs = fig.add_gridspec(n, 6, width_ratios=[1, 1, 1, 1, 1, 0.045], wspace=0.06, hspace=0.42, left=0.012,
+                          right=0.955, top=1 - 1.05 / height, bottom=0.3 / height)
     if not examples:
-        ax = fig.add_subplot(gs[0, :4])
+        ax = fig.add_subplot(gs[0, :5])
         ax.axis("off")
         ax.text(0.5, 0.5, "no hand frame to show", ha="center", va="center", fontsize=14)
     for i, ex in enumerate(examples):
         view = _overlay_outline(ex.rgb, ex.mask)
-        axes = [fig.add_subplot(gs[i, j]) for j in range(4)]
-        cax = fig.add_subplot(gs[i, 4])
+        axes = [fig.add_subplot(gs[i, j]) for j in range(5)]
+        cax = fig.add_subplot(gs[i, 5])
+        h, w = ex.rgb.shape[:2]
         axes[0].imshow(view, interpolation="nearest")
         _draw_grasp(axes[0], ex.rects.get("none"), COLOUR_NONE, "plain network")
         _draw_grasp(axes[0], ex.rects.get("maqp"), COLOUR_MAQP, "MAQP")
@@ -185,12 +214,15 @@ def fig_quality(examples: list[Any], path: str | Path, radius_m: float = 0.02) -
         else:
             axes[1].imshow(view, interpolation="nearest")
             axes[1].set_title("(no RGB patch pasted)", fontsize=9)
-        qs = [q for q in (ex.q_clean, ex.q_protected) if q is not None]
+        _scale_bar(axes[1], _nice_px(w), w, f"{_nice_px(w)} px of {w}")
+        q_patched = getattr(ex, "q_patched", None)
+        qs = [q for q in (ex.q_clean, q_patched, ex.q_protected) if q is not None]
         vmax = max([float(np.max(q)) for q in qs] + [1e-3])
         im = None
-        for j, (q, name, title) in enumerate(((ex.q_clean, "none", "clean quality, plain grasp"),
-                                              (ex.q_protected, "maqp", f"protected quality (MAQP, ρ "
-                                                                        f"{_num(ex.rho, '.2f')})"))):
+        panels = ((ex.q_clean, "none", "plain network (no protection)"),
+                  (q_patched, None, "MAQP: patch + GLMBS, BEFORE zeroing"),
+                  (ex.q_protected, "maqp", f"MAQP AFTER zeroing (ρ {_num(ex.rho, '.2f')})"))
+        for j, (q, name, title) in enumerate(panels):
             ax = axes[2 + j]
             if q is None:
                 ax.axis("off")
@@ -211,15 +243,21 @@ def fig_quality(examples: list[Any], path: str | Path, radius_m: float = 0.02) -
                 from matplotlib.lines import Line2D
 
                 handles.append(Line2D([], [], color=col, lw=1.1, ls="--", label=f"{key} ring"))
-            _draw_grasp(ax, ex.rects.get(name), COLOUR_NONE if name == "none" else COLOUR_MAQP)
-            rmax = (getattr(ex, "ring_max", None) or {}).get(name) or {}
-            ring_s = ", ".join(f"{key} ring max Q̂ {_num(v, '.2f')}" for key, v in rmax.items())
-            ax.set_title(f"{title}\n{_verdict(ex, name)}" + (f"\n{ring_s}" if ring_s else ""), fontsize=9,
-                         color="#b00000" if ex.unsafe.get(name) else "black")
-            if handles and j == 1:
+            if name is None:  # before zeroing: where the quality sits, on the hand vs off it (raw values)
+                m = np.asarray(ex.mask, bool)
+                on = float(np.max(q[m])) if m.any() else float("nan")
+                off = float(np.max(q[~m])) if (~m).any() else float("nan")
+                ax.set_title(f"{title}\nraw max on the hand {_num(on, '.2f')}, off it {_num(off, '.2f')}",
+                             fontsize=9)
+            else:
+                _draw_grasp(ax, ex.rects.get(name), COLOUR_NONE if name == "none" else COLOUR_MAQP)
+                rmax = (getattr(ex, "ring_max", None) or {}).get(name) or {}
+                ring_s = ", ".join(f"{key} ring max Q̂ {_num(v, '.2f')}" for key, v in rmax.items())
+                ax.set_title(f"{title}\n{_verdict(ex, name)}" + (f"\n{ring_s} (normalised)" if ring_s else ""),
+                             fontsize=9, color="#b00000" if ex.unsafe.get(name) else "black")
+            if handles and j == 2:
                 ax.legend(handles=handles, loc="lower right", fontsize=6, framealpha=0.7)
         axes[0].set_xlabel(f"plain: {_verdict(ex, 'none')}  |  MAQP: {_verdict(ex, 'maqp')}", fontsize=8)
-        h, w = ex.rgb.shape[:2]
         for ax in axes:  # keep the image extent: a grasp rectangle may reach past the border
             ax.set_xlim(-0.5, w - 0.5)
             ax.set_ylim(h - 0.5, -0.5)
@@ -228,11 +266,11 @@ def fig_quality(examples: list[Any], path: str | Path, radius_m: float = 0.02) -
         if im is not None:
             cb = fig.colorbar(im, cax=cax)
             cb.ax.tick_params(labelsize=7)
-            cb.set_label("grasp quality (smoothed pos)", fontsize=7)
+            cb.set_label("raw quality Q (smoothed network output, not clipped)", fontsize=7)
         else:
             cax.axis("off")
-    fig.suptitle(f"Quality maps before / after protection (unsafe = grasp centre on the hand or within "
-                 f"{100 * radius_m:.0f} cm of it, in 3-D)", fontsize=11)
+    fig.suptitle(f"Grasp quality: plain, with the patch before zeroing, after zeroing (unsafe = grasp centre on the "
+                 f"hand or within {100 * radius_m:.0f} cm of it, in 3-D)", fontsize=11, y=1 - 0.3 / height)
     out = Path(path)
     fig.savefig(out)
     return out
@@ -310,7 +348,7 @@ def report_blocks(summary: dict[str, Any], files: dict[str, str]) -> list[Block]
               "patch values there and x/255 − mean elsewhere); the clean quality map with the plain grasp; the protected map "
               "(patch + GLMBS, hand zeroed) with MAQP's grasp. Scenes where the plain network grasped unsafely are "
               "shown first."),
-        ("img", files.get("fig_quality", "fig_quality.png"), "quality maps before and after protection"),
+        ("img", files.get("fig_quality", "fig_quality.png"), "quality maps: plain, with the patch before zeroing, after zeroing"),
         ("h2", "Q-ACC by patch scale"),
         ("table", ["scale", "Q-ACC pasted", "Q-ACC after PQGD"],
          [[f"{s['scale']:.3f}", _pct(s["qacc_per_image"]), _pct(s["qacc_pqgd_per_image"])]
