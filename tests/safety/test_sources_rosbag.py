@@ -254,3 +254,37 @@ def test_realsense_frames_as_ros2_and_mcap_bags_give_the_replay_grasps(shared: P
     for bag in (tmp_path / "ros2", next((tmp_path / "mcap").glob("*.mcap"))):
         got = _run(weights, f"rosbag:{bag}", tmp_path / f"out_{bag.name}")
         _same_grasps(ref, got)
+
+
+def test_ros1_bag_with_uppercase_camera_info(tmp_path: Path) -> None:
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    Time, Header = ts.types["builtin_interfaces/msg/Time"], ts.types["std_msgs/msg/Header"]
+    Img, Info = ts.types[IMAGE], ts.types["sensor_msgs/msg/CameraInfo"]
+    Roi = ts.types["sensor_msgs/msg/RegionOfInterest"]
+    fr = _frames(2)
+    path = tmp_path / "cell.bag"
+    with Writer(path) as w:
+        conns = {k: w.add_connection(REALSENSE_TOPICS[k], mt, typestore=ts)
+                 for k, mt in (("color", IMAGE), ("depth", IMAGE), ("color_info", "sensor_msgs/msg/CameraInfo"))}
+        for i, (rgb, d, st) in enumerate(fr):
+            h = Header(seq=i, stamp=Time(sec=st // 10**9, nanosec=st % 10**9), frame_id="camera_color_optical_frame")
+            mm = np.round(d * 1000).astype("<u2")
+            msgs = {"color": Img(header=h, height=48, width=64, encoding="bgr8", is_bigendian=0, step=64 * 3,
+                                 data=np.ascontiguousarray(rgb[:, :, ::-1]).reshape(-1)),
+                    "depth": Img(header=h, height=48, width=64, encoding="16UC1", is_bigendian=0, step=128,
+                                 data=mm.view(np.uint8).reshape(-1)),
+                    "color_info": Info(header=h, height=48, width=64, distortion_model="plumb_bob",
+                                       D=np.zeros(5), K=np.array([50.0, 0, 31.5, 0, 51.0, 23.5, 0, 0, 1]),
+                                       R=np.eye(3).reshape(-1), P=np.zeros(12), binning_x=0, binning_y=0,
+                                       roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))}
+            for k, m in msgs.items():
+                w.write(conns[k], st, ts.serialize_ros1(m, conns[k].msgtype))
+    src = RosbagSource(path)
+    got = list(src)
+    assert src.intrinsics == INTR and len(got) == 2
+    np.testing.assert_array_equal(got[1].rgb, fr[1][0])
+    np.testing.assert_array_equal(got[1].depth, fr[1][1])
+    assert got[1].meta["stamp_ns"] == fr[1][2]
