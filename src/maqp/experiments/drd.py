@@ -864,7 +864,7 @@ def render_strip(tracker: Any, keys: dict[str, Any], tr: TrialResult) -> np.ndar
         t = "" if i is None else f" t={tracker.frames[i]['t']:.1f}s"
         note = "ok" if found else ("(not run: decided)" if stage == "final grasp" and tr.decided_at_s is not None
                                    else "(not seen)")
-        d.text((4, 7), f"{stage}{t} {note}", fill=(0, 0, 0) if found else (200, 0, 0))
+        d.text((4, 6), f"{stage}{t} {note}", fill=(0, 0, 0) if found else (200, 0, 0), font=_caption_font())
         tiles.append(np.concatenate([np.asarray(cap), tile], axis=0))
     strip = np.concatenate([np.pad(t, ((0, 0), (0, 4), (0, 0)), constant_values=255) for t in tiles], axis=1)
     head = Image.fromarray(np.full((24, strip.shape[1], 3), 255, np.uint8))
@@ -872,8 +872,24 @@ def render_strip(tracker: Any, keys: dict[str, Any], tr: TrialResult) -> np.ndar
         (4, 6), f"{tr.scene} trial {tr.trial}  protection={tr.protection}  target={tr.target_name}  "
                 f"DRD {'success' if tr.success else 'failure: ' + str(tr.failure_reason)}  min gripper-hand "
                 f"{'n/a' if tr.min_hand_gripper_m is None else f'{100 * tr.min_hand_gripper_m:.1f} cm'}",
-        fill=(0, 0, 0))
+        fill=(0, 0, 0), font=_caption_font())
     return np.concatenate([np.asarray(head), strip], axis=0)
+
+
+def _caption_font() -> Any:
+    """The strip captions' font: DejaVu Sans 12 px (matplotlib ships it) — Pillow's default 10-px font draws spaces
+    so narrow that "DRD failure: no first deviation" read as "DRDfailure: nofirstdeviation"."""
+    from PIL import ImageFont
+
+    try:
+        import matplotlib
+
+        return ImageFont.truetype(str(Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf"), 12)
+    except (ImportError, OSError):
+        try:
+            return ImageFont.load_default(size=12)
+        except TypeError:  # Pillow < 10.1
+            return ImageFont.load_default()
 
 
 # ---------------------------------------------------------------------------------------------------- run
