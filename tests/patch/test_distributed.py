@@ -78,7 +78,7 @@ def test_two_gloo_processes_give_the_single_process_patch(tmp_path: Path) -> Non
     torch.set_num_threads(1)
     model, x, cfg = _setup()
     single = train_patch(model, x, None, cfg, out_dir=tmp_path / "single", progress=False, log=None)
-    mp.start_processes(_rank, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True, start_method="spawn")
+    mp.start_processes(_rank, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True, start_method="fork")
     r0, r1 = (torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1))
     from maqp.patch import init_patches
 
