@@ -84,7 +84,6 @@ COLOR_FRAME_ID = "camera_color_optical_frame"
 def require_rosbags() -> Any:
     """Import ``rosbags`` or raise ConfigError saying how to install it."""
     try:
-        import rosbags  # noqa: F401
         from rosbags.highlevel import AnyReader
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ConfigError("ROS bags need the optional 'rosbags' library: pip install 'maqp[rosbag]' "
