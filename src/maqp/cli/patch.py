@@ -97,18 +97,22 @@ def _setup_threads(threads: int) -> None:
 
 def load_network(arch: Optional[str], weights: Path, input_size: Optional[int], channels_last: bool):
     """``(model, identity)``: the frozen network from ``weights`` and its identity for the patch sidecar."""
+    _, model, ident = _load_network(arch, weights, input_size, channels_last)
+    return model, ident
+
+
+def _load_network(arch: Optional[str], weights: Path, input_size: Optional[int], channels_last: bool):
+    """``(LoadedNetwork, model, identity)``: :func:`maqp.loading.load_network`, frozen (channels_last on request),
+    and the identity recorded in the patch sidecar."""
     import torch
 
-    from maqp.patch import freeze, sha256_file
-    from maqp.weights import load_model, load_weights
-    from maqp.zoo import resolve_zoo_spec
+    from maqp.loading import load_network as _load
+    from maqp.patch import freeze
 
-    weights = resolve_zoo_spec(weights)  # 'zoo:NAME' -> the bundled / on-demand file
-    if not Path(weights).is_file():
-        raise MaqpError(f"--weights: no such file {weights}")
-    model = load_model(weights, arch=arch)
+    net = _load(weights, arch=arch)  # 'zoo:NAME' -> the bundled / on-demand file
+    weights, model = net.path, net.model
     # an exported zoo file records the training file it came from: a patch trained on that file fits it too
-    trained = ((load_weights(weights)[1].get("provenance") or {}).get("trained_sha256"))
+    trained = net.identity["trained_sha256"]
     cfg = model.config
     size = int(input_size or cfg.input_size)
     freeze(model)
@@ -118,13 +122,13 @@ def load_network(arch: Optional[str], weights: Path, input_size: Optional[int], 
         "arch": cfg.name,
         "weights": str(weights),
         "weights_name": Path(weights).name,
-        "weights_sha256": sha256_file(weights),
+        "weights_sha256": net.identity["weights_sha256"],
         "trained_sha256": trained,
         "input_size": size,
         "in_channels": cfg.in_channels,
         "channel_size": getattr(cfg, "channel_size", None),
     }
-    return model, ident
+    return net, model, ident
 
 
 def load_split(
@@ -406,7 +410,8 @@ def register(app: typer.Typer) -> None:
         display.start("preparing", None, info="loading torch, the network and the data")
         try:
             from maqp.adapt.pqgd import PQGDConfig
-            from maqp.patch import EvalConfig, check_patch_for_network, evaluate_patch, load_patch
+            from maqp.loading import check_patch_fits
+            from maqp.patch import EvalConfig, evaluate_patch, load_patch
             from maqp.patch.evaluate import stack_inputs
             from maqp.patch.patches import write_json
 
@@ -416,12 +421,8 @@ def register(app: typer.Typer) -> None:
                 raise MaqpError(f"--value-clip must be input, unit or none, not {value_clip!r}")
             _setup_threads(threads)
             pp = load_patch(patch)
-            model, ident = load_network(arch, weights, None, channels_last)
-            recorded = ((pp.meta or {}).get("network") or {}).get("weights_sha256")
-            sha = recorded if recorded is not None and recorded == ident.get("trained_sha256") else \
-                ident["weights_sha256"]
-            check_patch_for_network(pp, ident["input_size"], ident["in_channels"], ident["arch"],
-                                    sha, allow_other_network, source=str(patch))
+            net, model, ident = _load_network(arch, weights, None, channels_last)
+            check_patch_fits(pp, net, allow_other_network=allow_other_network, source=str(patch))
             ds = load_split(dataset, root, split, ident["input_size"], ident["in_channels"], opts=_data_opts(data_opt))
             x = stack_inputs(ds, f"the {split} split of {dataset}")
             cfg = EvalConfig(
