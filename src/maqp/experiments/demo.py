@@ -370,8 +370,8 @@ def _channels_name(in_channels: int) -> str:
 
 
 def _resolve_network(cfg: DemoConfig) -> tuple[Any, dict[str, Any]]:
+    from maqp.loading import load_network
     from maqp.patch import freeze
-    from maqp.weights import load_model
 
     if cfg.weights is not None:
         wp = Path(cfg.weights)
@@ -382,8 +382,9 @@ def _resolve_network(cfg: DemoConfig) -> tuple[Any, dict[str, Any]]:
 
             if cfg.arch not in list_models():
                 raise ConfigError(f"--arch {cfg.arch!r} is not one of {', '.join(list_models())}")
-        model = load_model(wp, arch=cfg.arch)
-        ident = {"source": "weights", "name": wp.stem, "weights": str(wp), **weights_identity(wp, model)}
+        net = load_network(wp, arch=cfg.arch)
+        model = net.model
+        ident = {"source": "weights", "name": wp.stem, "weights": str(wp), **net.identity}
     else:
         zoo = _zoo()
         entries = {e.name: e for e in zoo.list_zoo()}
@@ -392,10 +393,10 @@ def _resolve_network(cfg: DemoConfig) -> tuple[Any, dict[str, Any]]:
             raise ConfigError(f"--model {name!r} is not a zoo model; choose one of "
                               f"{', '.join(n for n, e in entries.items() if e.path) or '(none present)'} "
                               f"(or pass --weights FILE)")
-        wp = Path(zoo.zoo_path(name))  # WeightsError with the command that produces it when the file is absent
-        model = zoo.load_zoo_model(name)
+        net = load_network(f"zoo:{name}")  # WeightsError with the command that produces it when the file is absent
+        wp, model = net.path, net.model
         e = entries[name]
-        ident = {"source": "zoo", "name": name, "weights": str(wp), **weights_identity(wp, model),
+        ident = {"source": "zoo", "name": name, "weights": str(wp), **net.identity,
                  "zoo_metrics": dict(e.metrics or {}), "storage_dtype": e.storage_dtype}
     mc = model.config
     ident.update({"arch": mc.name, "input_size": int(mc.input_size), "in_channels": int(mc.in_channels),
