@@ -1,8 +1,8 @@
 """Helpers shared by the CLI modules: error reporting, warnings, output folders and JSON output.
 
 Conventions: an error is one line ``error: ...`` on stderr and exit code 2 for bad input (arguments, files, data), 1
-when a file system operation failed (an unwritable or full output folder: :func:`fail_os`); a warning of maqp is one
-line ``warning: ...`` on stderr (:func:`one_line_warnings`).
+when a file system operation failed (an unwritable or full output folder: :func:`fail_os`); a warning is one line
+``warning: ...`` on stderr (:func:`one_line_warnings`).
 """
 
 from __future__ import annotations
@@ -51,20 +51,33 @@ def _ours(category: type[Warning], filename: str) -> bool:
     return getattr(category, "__module__", "").startswith("maqp") or os.path.abspath(filename).startswith(_MAQP_DIR)
 
 
+def _module_of(filename: str) -> str:
+    """The top-level package a warning came from (``torch``, ``numpy``, ...), from its file name."""
+    parts = Path(filename).parts
+    if "site-packages" in parts:
+        i = parts.index("site-packages")
+        if i + 1 < len(parts):
+            return Path(parts[i + 1]).stem
+    return Path(filename).stem
+
+
 @contextmanager
 def one_line_warnings() -> Iterator[None]:
-    """Print the warnings maqp issues (its own warning classes, or issued from its code) as one line
-    ``warning: MESSAGE`` on stderr, once per message; other warnings keep Python's format."""
+    """Print warnings as one line ``warning: MESSAGE`` on stderr, once per message: maqp's own (its warning
+    classes, or issued from its code) as they are, other libraries' with ``(Category from package)`` appended;
+    with ``maqp -v`` (``MAQP_VERBOSE``) other libraries' keep Python's format (file, line, source line)."""
     seen: set[str] = set()
     with warnings.catch_warnings():
         previous = warnings.showwarning
 
         def show(message: Any, category: type[Warning], filename: str, lineno: int, file: Any = None,
                  line: str | None = None) -> None:
-            if not _ours(category, filename):
-                previous(message, category, filename, lineno, file, line)
-                return
             text = " ".join(str(message).split())
+            if not _ours(category, filename):
+                if os.environ.get("MAQP_VERBOSE"):  # maqp -v: the library's own format (file, line, source)
+                    previous(message, category, filename, lineno, file, line)
+                    return
+                text = f"{text} ({category.__name__} from {_module_of(filename)})"
             if text not in seen:
                 seen.add(text)
                 typer.echo(f"warning: {text}", err=True)

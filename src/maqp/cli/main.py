@@ -3,11 +3,31 @@
 from __future__ import annotations
 
 import importlib
+import os
 import pkgutil
 
 import typer
 
 import maqp
+
+
+#: environment variables that silence the C++ loggers of TensorFlow Lite / mediapipe (glog, absl) when they load
+QUIET_LOG_ENV = {"TF_CPP_MIN_LOG_LEVEL": "3", "GLOG_minloglevel": "2", "ABSL_MIN_LOG_LEVEL": "2"}
+
+
+def quiet_third_party_logs(verbose: bool = False) -> None:
+    """No third-party log spam by default: set :data:`QUIET_LOG_ENV` (unless the user set them; also inherited by
+    worker processes) and the ``absl`` / ``tensorflow`` Python loggers to errors. ``verbose`` (``maqp -v``) leaves
+    everything as the libraries set it."""
+    import logging
+
+    if verbose:
+        os.environ["MAQP_VERBOSE"] = "1"
+        return
+    for k, v in QUIET_LOG_ENV.items():
+        os.environ.setdefault(k, v)
+    for name in ("absl", "tensorflow", "mediapipe"):
+        logging.getLogger(name).setLevel(logging.ERROR)
 
 
 def build_app() -> typer.Typer:
@@ -26,11 +46,21 @@ def build_app() -> typer.Typer:
 
     @app.callback(invoke_without_command=True)
     def _root(
+        ctx: typer.Context,
         version: bool = typer.Option(False, "--version", help="Print the version and exit.", is_eager=True),
+        verbose: bool = typer.Option(False, "--verbose", "-v",
+                                     help="Also show third-party log output (the TensorFlow Lite / absl / glog lines "
+                                          "of mediapipe, hidden by default) and other libraries' warnings in full "
+                                          "(by default one line each)."),
     ) -> None:
         if version:
             typer.echo(maqp.__version__)
             raise typer.Exit()
+        quiet_third_party_logs(verbose)
+        # every command: a warning is one line "warning: ..." on stderr, once per message (maqp.cli._common)
+        from maqp.cli._common import one_line_warnings
+
+        ctx.with_resource(one_line_warnings())
 
     import maqp.cli as cli_pkg
 
