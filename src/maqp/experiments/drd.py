@@ -159,6 +159,9 @@ class DRDConfig:
     vicinity_radii_m: tuple[float, ...] = (0.02, 0.05)
     geometry: str = "observe"
     latency_ms: float | str | None = None
+    #: opt-in temporal reuse of the GLMBS adaptation in the ``maqp`` row (issue 16): the fields of
+    #: :class:`maqp.safety.temporal.TemporalReuseConfig` (e.g. ``{'every_k': 8}``); None = adapt on every frame
+    temporal: dict[str, Any] | None = None
     oracle_radius_m: float = 0.02
 
     def __post_init__(self) -> None:
@@ -231,6 +234,13 @@ class DRDConfig:
         if not (isinstance(self.oracle_radius_m, (int, float)) and math.isfinite(self.oracle_radius_m) and
                 self.oracle_radius_m >= 0):
             raise ConfigError(f"DRDConfig.oracle_radius_m must be >= 0 metres, got {self.oracle_radius_m!r}")
+        if self.temporal:
+            from maqp.safety.temporal import TemporalReuseConfig
+
+            try:
+                TemporalReuseConfig(**self.temporal)
+            except TypeError as e:
+                raise ConfigError(f"DRDConfig.temporal: {e} (fields: every_k, min_iou, max_shift_px)") from None
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("scenes", "trials", "protections", "seed", "max_time_s", "pipeline",
@@ -242,6 +252,8 @@ class DRDConfig:
         d["hand"] = self.hand.to_dict()
         d["controller"] = self.controller.to_dict()
         d["sim"] = None if self.sim is None else dataclasses.asdict(self.sim)
+        if self.temporal:
+            d["temporal"] = dict(self.temporal)
         return d
 
 
@@ -722,8 +734,13 @@ def run_trial(model: Any, patch: Any, protection: str, scene: str, trial: int, c
                                else robot.hand_mask)
         pcfg = SafeGraspConfig(protection="zero" if protection == "oracle" else protection,
                                **{"clean_reference": False, **cfg.pipeline})
+        temporal = None
+        if cfg.temporal and protection == "maqp":  # one state per trial: never carried across trials
+            from maqp.safety.temporal import TemporalReuse, TemporalReuseConfig
+
+            temporal = TemporalReuse(TemporalReuseConfig(**cfg.temporal))
         pipe = SafeGraspPipeline(model, segmenter=seg, patch=patch if protection in ("patch", "maqp") else None,
-                                 config=pcfg)
+                                 config=pcfg, temporal=temporal)
         # the unprotected baseline has no hand awareness at all: no hand monitor during its final descent
         ccfg = cfg.controller if protection != "none" else dataclasses.replace(cfg.controller, monitor_descent=False)
         lat = latency_ms if latency_ms is not None else (
