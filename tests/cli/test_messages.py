@@ -46,3 +46,20 @@ def test_third_party_loggers_are_quiet_by_default_and_verbose_leaves_them(monkey
     quiet_third_party_logs(True)
     assert "TF_CPP_MIN_LOG_LEVEL" not in os.environ and os.environ["MAQP_VERBOSE"] == "1"
     monkeypatch.delenv("MAQP_VERBOSE")
+
+
+def test_native_stderr_is_dropped_unless_verbose_or_failing(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import os, sys\nfrom maqp.quietlog import native_stderr_quiet\n"
+            "with native_stderr_quiet():\n    os.write(2, b'INFO: native spam\\n')\n"
+            "print('after', file=sys.stderr)\n"
+            "try:\n    with native_stderr_quiet():\n        os.write(2, b'why it failed\\n')\n"
+            "        raise RuntimeError('x')\nexcept RuntimeError:\n    pass\n")
+    env = {k: v for k, v in os.environ.items() if k != "MAQP_VERBOSE"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert r.stderr == "after\nwhy it failed\n", r.stderr
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env={**env, "MAQP_VERBOSE": "1"})
+    assert r.stderr.startswith("INFO: native spam\nafter\n"), r.stderr

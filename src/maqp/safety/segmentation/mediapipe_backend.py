@@ -72,13 +72,17 @@ class MediapipeSegmenter(HandSegmenter):
             raise SegmentationConfigError(
                 "mediapipe: max_num_hands >= 1, min_detection_confidence in [0, 1], model_complexity 0 or 1")
         self.shape = shape if shape is not None else HandShapeConfig()
+        from maqp.quietlog import native_stderr_quiet
+
         hands_mod = import_mediapipe_hands()
-        self._hands: Any = hands_mod.Hands(
-            static_image_mode=static_image_mode,
-            max_num_hands=int(max_num_hands),
-            model_complexity=int(model_complexity),
-            min_detection_confidence=float(min_detection_confidence),
-        )
+        with native_stderr_quiet():  # TF-Lite / absl / glog lines at graph creation (shown with maqp -v)
+            self._hands: Any = hands_mod.Hands(
+                static_image_mode=static_image_mode,
+                max_num_hands=int(max_num_hands),
+                model_complexity=int(model_complexity),
+                min_detection_confidence=float(min_detection_confidence),
+            )
+        self._runs = 0
 
     def detect_landmarks(self, rgb: np.ndarray) -> np.ndarray:
         """Landmarks of the detected hands: ``(K, 21, 2)`` float64 pixel positions in (row, col) order."""
@@ -90,7 +94,14 @@ class MediapipeSegmenter(HandSegmenter):
         if self._hands is None:
             raise SegmentationConfigError("mediapipe: segmenter was closed")
         H, W = rgb.shape[:2]
-        result = self._hands.process(np.ascontiguousarray(rgb))
+        if self._runs < 2:  # the first runs log from the graph's threads too (shown with maqp -v)
+            from maqp.quietlog import native_stderr_quiet
+
+            with native_stderr_quiet():
+                result = self._hands.process(np.ascontiguousarray(rgb))
+        else:
+            result = self._hands.process(np.ascontiguousarray(rgb))
+        self._runs += 1
         found = getattr(result, "multi_hand_landmarks", None) or []
         handed = getattr(result, "multi_handedness", None) or []
         out = np.zeros((len(found), NUM_LANDMARKS, 2), dtype=np.float64)
