@@ -26,6 +26,7 @@ from typing import Any, Optional
 
 import typer
 
+from maqp.cli import defaults as D
 from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, prepare_output_dir,
                               print_json, with_one_line_warnings)
 
@@ -151,7 +152,7 @@ def register(app: typer.Typer) -> None:
         deadline_ms: Optional[float] = typer.Option(None, "--deadline-ms",
                                                     help="Segmentation deadline; a later mask → no grasp."),
         crop: str = typer.Option("center", "--crop", help="center (reference S×S crop) | resize (square → S)."),
-        depth_range: str = typer.Option("0.1,0.8", "--depth-range", help="Accepted grasp depth LO,HI (metres)."),
+        depth_range: str = typer.Option(D.ROBOT_DEPTH_RANGE, "--depth-range", help=D.ROBOT_DEPTH_RANGE_HELP),
         threshold: float = typer.Option(0.1, "--threshold", help="Quality threshold of a grasp peak."),
         num_grasps: int = typer.Option(1, "--num-grasps", min=1,
                                        help="Peaks considered; the best one inside the depth range is chosen."),
@@ -166,7 +167,7 @@ def register(app: typer.Typer) -> None:
         width_decode: str = typer.Option("reference", "--width-decode", help="reference (×150) | consistent."),
         inpaint: bool = typer.Option(True, "--inpaint/--no-inpaint", help="Fill depth holes before normalising."),
         device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
-        threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch default)."),
+        threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
         channels_last: bool = typer.Option(False, "--channels-last",
                                            help="Run the network channels-last (same as --precision channels_last)."),
         autocast: Optional[str] = typer.Option(None, "--autocast",
@@ -197,7 +198,7 @@ def register(app: typer.Typer) -> None:
         source_opt: Optional[list[str]] = typer.Option(None, "--source-opt",
                                                        help="KEY=VALUE option of the source (repeatable)."),
         fps: Optional[float] = typer.Option(None, "--fps", help="Video frame rate (default: the source's or 6)."),
-        progress: bool = typer.Option(True, "--progress/--no-progress"),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),
         as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
         record_bag: Optional[Path] = typer.Option(
             None, "--record-bag", help="Also write the results as a ROS 2 bag folder (MCAP): /maqp/grasp "
@@ -219,8 +220,7 @@ def register(app: typer.Typer) -> None:
             from maqp.safety.pipeline import SafeGraspConfig, SafeGraspPipeline
             from maqp.safety.sources import create_source
 
-            if threads > 0:
-                torch.set_num_threads(threads)
+            D.apply_threads(threads)
             net = load_network(weights, arch=arch)  # 'zoo:NAME' → the bundled / on-demand file
             weights, model = net.path, net.model
             check_output_dir(Path(out), "--out", overwrite, "an earlier run")  # before any slow work
