@@ -198,7 +198,8 @@ def register(app: typer.Typer) -> None:
         source_opt: Optional[list[str]] = typer.Option(None, "--source-opt",
                                                        help="KEY=VALUE option of the source (repeatable)."),
         fps: Optional[float] = typer.Option(None, "--fps", help="Video frame rate (default: the source's or 6)."),
-        progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),
+        progress: bool = typer.Option(True, "--progress/--no-progress",
+                                      help="A progress bar over the frames on stderr (stdout keeps --json)."),
         as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
         record_bag: Optional[Path] = typer.Option(
             None, "--record-bag", help="Also write the results as a ROS 2 bag folder (MCAP): /maqp/grasp "
