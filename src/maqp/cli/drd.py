@@ -8,6 +8,7 @@ from typing import Optional
 
 import typer
 
+from maqp.cli import defaults as D
 from maqp.cli._common import MaqpError, fail, print_json
 
 
@@ -67,7 +68,7 @@ def register(app: typer.Typer) -> None:
         allow_other_network: bool = typer.Option(False, "--allow-other-network",
                                                  help="Use a patch trained on other weights (transfer)."),
         device: str = typer.Option("cpu", "--device", help="torch device of the network."),
-        threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads."),
+        threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
         out: Optional[Path] = typer.Option(None, "--out", "-o",
                                            help="Write table.md, summary.json, trials.jsonl and strips/ here."),
         json_out: bool = typer.Option(False, "--json", help="Print the summary (rows and trials) as JSON."),
@@ -89,8 +90,7 @@ def register(app: typer.Typer) -> None:
             from maqp.weights.io import sha256_file
 
             import_mujoco()  # the install hint before anything slow
-            if threads is not None:
-                torch.set_num_threads(int(threads))
+            D.apply_threads(threads)
             net = load_network(weights, arch=arch)  # 'zoo:NAME' → the bundled / on-demand file
             model = net.model.to(device)
             size = int(input_size or model.config.input_size)

@@ -9,6 +9,7 @@ from typing import Optional
 
 import typer
 
+from maqp.cli import defaults as D
 from maqp.cli._common import MaqpError, fail
 
 
@@ -45,7 +46,7 @@ def register(app: typer.Typer) -> None:
                                            help="Train rows without weights first with maqp train (budget schedule)."),
         zoo: bool = typer.Option(True, "--zoo/--no-zoo", help="Use bundled zoo models for rows without weights."),
         seed: int = typer.Option(0, "--seed", min=0, help="Seed of patch init/batches and of the placements."),
-        threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch default)."),
+        threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
         executor: str = typer.Option("serial", "--executor",
                                      help="serial (one process) | ray (the independent jobs in parallel on a Ray "
                                           "cluster; pip install 'maqp[ray]'). The records are the same."),
@@ -70,6 +71,8 @@ def register(app: typer.Typer) -> None:
                            f"{Path(out or from_results) / 'tables.md'}")
                 return
             out = out or Path("runs/reproduce")
+            if not threads:
+                D.apply_threads(0)  # the free cores now (a given --threads is set by the run itself)
             argv = shlex.join(["maqp", *sys.argv[1:]]) if Path(sys.argv[0]).name == "maqp" else None
             cfg = ReproduceConfig(
                 budget=budget, tables=tables, weights=list(weights or []),  # type: ignore[arg-type]
