@@ -332,20 +332,47 @@ def environment() -> dict[str, Any]:
     return env
 
 
+def _eval_half(per_image: list[dict[str, Any]]) -> dict[str, float]:
+    """The 'eval' half of the seeded split (as :func:`maqp.patch.paste.split_hand_photos` draws it from the sorted
+    stems) recomputed from per-image records (rows measured before the split figures were recorded)."""
+    if not per_image:
+        return {}
+    stems = sorted(r["image"] for r in per_image)
+    n = len(stems)
+    k = min(max(int(round(SPLIT_TRAIN_FRACTION * n)), 1), n - 1) if n >= 2 else n
+    perm = np.random.default_rng(SPLIT_SEED).permutation(n)
+    ev = {stems[i] for i in perm[k:]}
+    rows = [r for r in per_image if r["image"] in ev]
+    if not rows:
+        return {}
+    return {"mean_iou": float(np.mean([r["iou"] for r in rows])),
+            "mean_recall": float(np.mean([r["recall"] for r in rows]))}
+
+
 def table(results: dict[str, Any]) -> str:
-    lines = ["| backend | options | mean IoU | median IoU | min IoU | recall | precision | 1280×720 IoU | 384×216 IoU "
-             "| latency median (ms) | p90 (ms) | 1280×720 lat. (ms) | 384×216 lat. (ms) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    """Markdown table of a results file: all 20 photos, the held-out 'eval' half, latency, and the area marked on
+    the hand-free RealSense frames (RGB-D, where measured)."""
+    lines = ["| backend | options | mean IoU | median IoU | min IoU | recall | precision | eval-half IoU | eval-half "
+             "recall | 1280×720 IoU | 384×216 IoU | latency median (ms) | p90 (ms) | 1280×720 lat. (ms) | "
+             "384×216 lat. (ms) | hand-free RealSense marked (mean / max % of frame) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    nan = float("nan")
     for label, r in results["backends"].items():
         bs = r["by_size"]
         big, small = bs.get("1280x720", {}), bs.get("384x216", {})
         opts = ", ".join(f"{k}={v}" for k, v in r["options"].items() if k != "folder") or "defaults"
+        name = r["backend"] + (f" [{r['tag']}]" if r.get("tag") else "")
+        ev = r.get("by_split", {}).get("eval") or _eval_half(r.get("per_image", []))
+        nh = r.get("no_hand_rgbd", {}).get("rgbd")
+        fp = f"{100 * nh['mean_false_positive_fraction']:.2f} / {100 * nh['max_false_positive_fraction']:.2f}" \
+            if nh else "–"
         lines.append(
-            f"| {r['backend']} | {opts} | {r['mean_iou']:.3f} | {r['median_iou']:.3f} | {r['min_iou']:.3f} | "
-            f"{r['mean_recall']:.3f} | {r['mean_precision']:.3f} | "
-            f"{big.get('mean_iou', float('nan')):.3f} | {small.get('mean_iou', float('nan')):.3f} | "
+            f"| {name} | {opts} | {r['mean_iou']:.3f} | {r['median_iou']:.3f} | {r['min_iou']:.3f} | "
+            f"{r['mean_recall']:.3f} | {r['mean_precision']:.3f} | {ev.get('mean_iou', nan):.3f} | "
+            f"{ev.get('mean_recall', nan):.3f} | "
+            f"{big.get('mean_iou', nan):.3f} | {small.get('mean_iou', nan):.3f} | "
             f"{r['latency_ms_median']:.1f} | {r['latency_ms_p90']:.1f} | "
-            f"{big.get('latency_ms_median', float('nan')):.1f} | {small.get('latency_ms_median', float('nan')):.1f} |")
+            f"{big.get('latency_ms_median', nan):.1f} | {small.get('latency_ms_median', nan):.1f} | {fp} |")
     return "\n".join(lines)
 
 
@@ -353,6 +380,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, help="folder with images/ and masks/")
     ap.add_argument("--backends", nargs="+", default=["classical", "none", "mask"])
+    ap.add_argument("--tag", default="", help="appended to each backend's label in the results (e.g. the "
+                    "environment: 'default' measures something else with and without mediapipe installed)")
     ap.add_argument("--warmup", type=int, default=2, help="untimed calls on the first image")
     ap.add_argument("--json", action="store_true", help="print the full results as JSON on stdout")
     ap.add_argument("--update", type=Path, help="merge the results into this JSON file (by backend spec)")
@@ -397,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
                                                 args.warmup)
         r["environment"] = environment()
         r["command"] = command
+        if args.tag:
+            label = f"{label} [{args.tag}]"
+            r["tag"] = args.tag
         results["backends"][label] = r
         print(f"{label:40s} mean IoU {r['mean_iou']:.3f}  median {r['median_iou']:.3f}  "
               f"latency median {r['latency_ms_median']:.1f} ms  (n={r['n_images']})", file=sys.stderr)
