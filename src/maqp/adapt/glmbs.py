@@ -54,9 +54,8 @@ from torch import nn
 
 from maqp.adapt.pqgd import pqgd_update
 from maqp.errors import ConfigError
-from maqp.patch.loss import minmax_normalise
-from maqp.patch.paste import insert_patch_through_mask
-from maqp.patch.patches import MODALITIES, PatchPair, check_choice, modalities_for, modality_channels
+from maqp.core.ops import insert_patch_through_mask, minmax_normalise
+from maqp.core.patchpair import MODALITIES, PatchPair, check_choice, modalities_for, modality_channels
 
 logger = logging.getLogger(__name__)
 

@@ -57,7 +57,7 @@ def _mask4(mask: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 def quality_loss(q_raw: torch.Tensor, mask: torch.Tensor, loss_mean: str = "mask", norm_eps: float = 1e-8) -> torch.Tensor:
     """``Σ_i −E_{M_i}(Q̂_i)`` (``'mask'``) or ``−Σ_i mean_HW(Q̂_i·M_i)`` (``'all'``); Q̂ per-image min–max."""
-    from maqp.patch.loss import minmax_normalise
+    from maqp.core.ops import minmax_normalise
 
     qn = minmax_normalise(q_raw, norm_eps)
     m = mask.to(qn.dtype)
@@ -95,7 +95,7 @@ def channel_steps(
     dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
     """The per-channel step sizes (1×C×1×1): ``alpha_depth`` on the depth channel, ``alpha_rgb`` on RGB."""
-    from maqp.patch.patches import modality_channels
+    from maqp.core.patchpair import modality_channels
 
     d_ch, rgb_ch = modality_channels(n_channels)
     a = torch.full((n_channels,), float(alpha), dtype=dtype, device=device)

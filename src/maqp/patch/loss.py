@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from maqp.errors import ConfigError
+from maqp.core.ops import minmax_normalise  # noqa: F401 - moved to maqp.core (re-exported here)
 
 LOSS_MODES: tuple[str, ...] = ("paper", "qfaap-code")
 
@@ -85,23 +86,6 @@ class AQPLossConfig:
 
     def to_dict(self) -> dict[str, float | str]:
         return asdict(self)
-
-
-def minmax_normalise(q: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
-    """Per-image min–max normalisation of N×1×H×W (or N×H×W) maps over (H, W), clamped to [0, 1].
-
-    With ``eps = 0`` (the Q-ACC definition, spec §3.4) a flat map gives 0 everywhere instead of NaN;
-    with ``eps > 0`` the denominator is ``max − min + eps``.
-    """
-    mn = q.amin(dim=(-2, -1), keepdim=True)
-    mx = q.amax(dim=(-2, -1), keepdim=True)
-    d = mx - mn
-    if eps > 0:
-        out = (q - mn) / (d + eps)
-    else:
-        flat = d <= 0
-        out = torch.where(flat, torch.zeros_like(q), (q - mn) / torch.where(flat, torch.ones_like(d), d))
-    return out.clamp(0.0, 1.0)
 
 
 def total_variation(patch: torch.Tensor) -> torch.Tensor:

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from maqp.errors import ConfigError, DataError
+from maqp.core.ops import insert_patch_through_mask  # noqa: F401 - moved to maqp.core (re-exported here)
 from maqp.patch.patches import PatchPair
 
 
@@ -177,47 +178,6 @@ def paste_patches(
     m = (vr[:, :, None] & vc[:, None, :])[:, None]  # N×1×H×W
     x_adv = torch.where(m & cmask[None, :, None, None], canvas, x)
     return x_adv, m.to(x.dtype)
-
-
-def insert_patch_through_mask(
-    x: torch.Tensor,
-    patch: PatchPair | torch.Tensor,
-    mask: torch.Tensor,
-    channel_mask: torch.Tensor | None = None,
-    modalities: str | None = None,
-) -> torch.Tensor:
-    """Reveal a full-size patch through a per-pixel mask (spec A17, Eq. 7/12/13): ``x' = x(1−M) + p·M``.
-
-    ``x`` is N×C×S×S, ``patch`` a :class:`PatchPair` or C×S×S tensor aligned to the crop (no resizing: its side
-    must equal S), ``mask`` N×1×S×S (or 1×S×S / S×S), bool or float (values > 0.5 count as inside). Pixels outside
-    the mask and unpasted channels are ``x`` unchanged. Differentiable with respect to the patch.
-    """
-    if x.ndim != 4:
-        raise ConfigError(f"insert_patch_through_mask: x must be N×C×H×W, got {tuple(x.shape)}")
-    n, c, h, w = x.shape
-    if isinstance(patch, PatchPair):
-        p, cmask = patch.as_input(c, modalities)
-    else:
-        p = patch
-        cmask = channel_mask if channel_mask is not None else torch.ones(c, dtype=torch.bool)
-    if p.ndim != 3 or p.shape[0] != c:
-        raise ConfigError(f"insert_patch_through_mask: patch {tuple(p.shape)} does not match a {c}-channel input")
-    if tuple(p.shape[1:]) != (h, w):
-        raise ConfigError(
-            f"insert_patch_through_mask: the patch is {p.shape[1]}×{p.shape[2]} but the input is {h}×{w}; the full "
-            "patch is aligned to the crop, not resized (spec A17)"
-        )
-    m = mask
-    if m.ndim == 2:
-        m = m[None, None]
-    elif m.ndim == 3:
-        m = m[:, None] if m.shape[0] == n and n != 1 else m[None]
-    if m.ndim != 4 or m.shape[1] != 1 or tuple(m.shape[2:]) != (h, w) or m.shape[0] not in (1, n):
-        raise ConfigError(f"insert_patch_through_mask: mask {tuple(mask.shape)} does not match input {tuple(x.shape)}")
-    m = (m > 0.5) if m.dtype != torch.bool else m
-    m = m.to(x.device)
-    sel = m & cmask.to(x.device)[None, :, None, None]
-    return torch.where(sel, p.to(device=x.device, dtype=x.dtype)[None], x)
 
 
 # ------------------------------------------------------------------------------------------------- hand masks

@@ -439,10 +439,9 @@ def load_model(path: str | os.PathLike[str], arch: str | None = None, **kw: Any)
     """
     from maqp.models import create_model, load_state_dict_checked
 
-    if str(os.fspath(path)).startswith("zoo:"):  # a bundled / on-demand zoo model (maqp.zoo), e.g. 'zoo:NAME'
-        from maqp.zoo import resolve_zoo_spec
+    from maqp.resolvers import resolve_spec
 
-        path = resolve_zoo_spec(path)
+    path = resolve_spec(path)  # 'zoo:NAME' through the resolver hook (maqp.weights never imports maqp.zoo)
     p = Path(path)
     sd, meta = load_weights(p)
     name = arch or meta.get("arch")
