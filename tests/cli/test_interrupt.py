@@ -91,3 +91,12 @@ def test_a_second_ctrl_c_exits_at_once(tmp_path):
     assert p.wait(timeout=10) == 130 and time.monotonic() - t < 5
     err = p.stderr.read()
     assert "finishing the sleep" in err and "second Ctrl-C" in err
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_a_command_without_checkpoints_is_one_line_and_exit_130():
+    r = run_on_pty(["zoo", "evaluate", "ggcnn2_synth_rgbd", "--num", "40", "--sets", "single"], timeout_s=120,
+                   sigint_when=r"O-ACC single")
+    assert r.rc == 130, r.text[-1500:]
+    assert "interrupted: maqp zoo evaluate stopped (Ctrl-C)" in r.text
+    assert "Traceback" not in r.text and "Aborted" not in r.text

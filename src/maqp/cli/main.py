@@ -30,6 +30,30 @@ def quiet_third_party_logs(verbose: bool = False) -> None:
         logging.getLogger(name).setLevel(logging.ERROR)
 
 
+def _stop_cleanly_on_ctrl_c(ctx: typer.Context) -> None:
+    """Ctrl-C outside a checkpointing loop: one line saying what stopped and exit 130 (not click's "Aborted!",
+    exit 1). ``maqp train`` / ``maqp patch train`` replace this handler while they train (they save and say how to
+    resume, :mod:`maqp.interrupt`); the previous handler is back when the command returns."""
+    import signal
+    import sys
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    words = [a for a in sys.argv[1:] if not a.startswith("-")][:2]
+    what = "maqp " + " ".join(words) if words else "maqp"
+
+    def handler(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C: Python's own
+        sys.stderr.write(f"\ninterrupted: {what} stopped (Ctrl-C) before it finished; it keeps no checkpoint: "
+                         "run it again to start over\n")
+        sys.stderr.flush()
+        raise SystemExit(130)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    ctx.call_on_close(lambda: signal.signal(signal.SIGINT, previous))
+
+
 def build_app() -> typer.Typer:
     """Build the ``maqp`` typer app, registering every ``maqp.cli.<module>.register``."""
     app = typer.Typer(
@@ -61,6 +85,7 @@ def build_app() -> typer.Typer:
         from maqp.cli._common import one_line_warnings
 
         ctx.with_resource(one_line_warnings())
+        _stop_cleanly_on_ctrl_c(ctx)
 
     import maqp.cli as cli_pkg
 
