@@ -20,6 +20,9 @@ the run's start wall time + the frame's offset). Entity paths (:data:`ENTITY_PAT
 
 from __future__ import annotations
 
+import os
+import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +47,20 @@ def require_rerun() -> Any:
     return rr
 
 
+def _spawn_viewer(rec: Any) -> None:
+    """Start a Rerun viewer (the ``rerun`` executable; the one installed beside this Python when not on PATH)."""
+    exe_dir = Path(sys.executable).parent
+    if shutil.which("rerun") is None and (exe_dir / "rerun").is_file():
+        os.environ["PATH"] = f"{exe_dir}{os.pathsep}{os.environ.get('PATH', '')}"
+    try:
+        rec.spawn(connect=False)
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ConfigError(f"--rerun: cannot start a Rerun viewer ({first}); install it (pip install rerun-sdk puts "
+                          "`rerun` on PATH) or record with --rerun-save FILE.rrd and open it with `rerun FILE.rrd`") \
+            from None
+
+
 class RerunSink:
     """A :class:`~maqp.safety.stream.FrameSink` logging each frame to Rerun (entities: module docstring).
 
@@ -63,11 +80,12 @@ class RerunSink:
             if self.save.suffix != ".rrd":
                 raise ConfigError(f"--rerun-save {self.save}: the file must end in .rrd")
             self.save.parent.mkdir(parents=True, exist_ok=True)
-        if spawn and self.save is not None:
-            self.rec.spawn(connect=False)
-            self.rec.set_sinks(rr.GrpcSink(), rr.FileSink(str(self.save)))
-        elif spawn:
-            self.rec.spawn()
+        if spawn:
+            _spawn_viewer(self.rec)
+            if self.save is not None:
+                self.rec.set_sinks(rr.GrpcSink(), rr.FileSink(str(self.save)))
+            else:
+                self.rec.connect_grpc()
         else:
             self.rec.save(str(self.save))
         self.base_ns = wall_ns()
