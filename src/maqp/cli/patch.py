@@ -294,6 +294,16 @@ def register(app: typer.Typer) -> None:
             if channels_last:
                 x_tr = x_tr.contiguous(memory_format=torch.channels_last)
             display.finish("preparing")
+            if display.active:  # the evaluation sizes up front: they do not follow --steps-per-epoch
+                n_te = int(x_te.shape[0])
+                per = n_te * eval_scales * eval_positions
+                display.log(
+                    f"patch train: {int(x_tr.shape[0])} training inputs, {cfg.total_steps} steps; evaluation "
+                    + (f"every {eval_every} epoch(s): {n_te} test images × {eval_scales} scales × {eval_positions} "
+                       f"position(s) = {per} placements" if eval_every else "per epoch off")
+                    + (f"; final: × {final_positions} positions = {n_te * eval_scales * final_positions} "
+                       f"placements" if final_positions else "; no final evaluation")
+                    + " (--eval-scales, --eval-positions, --eval-every, --final-positions)")
             from maqp.patch.distributed import PatchDDP
 
             ddp = PatchDDP.from_env("cpu")  # None unless torchrun started this process with WORLD_SIZE > 1

@@ -460,6 +460,8 @@ def train_patch(
                 break
     finally:
         interrupt.__exit__()
+        if step >= cfg.total_steps:
+            bar.done()
         bar.close()
         if tb is not None:
             tb.close()
@@ -599,6 +601,9 @@ class _Progress:
             self._p.log(epoch_line(row))
         elif self._log is not None:
             self._log(epoch_line(row))
+
+    def done(self) -> None:
+        self._p.finish("patch train")
 
     def close(self) -> None:
         if self._own:

@@ -642,6 +642,8 @@ def _train(cfg: TrainConfig, ctx: DistContext, components: TrainComponents | Non
                 break
     finally:
         interrupt.__exit__()
+        if step >= total:
+            bar.finish("train")
         if own_bar:
             bar.close()
         if tb is not None:
