@@ -47,7 +47,8 @@ def test_every_public_name_has_a_docstring_example_that_runs(name: str) -> None:
     assert res.failed == 0 and res.attempted > 0
 
 
-@pytest.mark.parametrize("module", ["maqp.loading", "maqp.safety.ground_truth", "maqp.weights.identity"])
+@pytest.mark.parametrize("module", ["maqp.loading", "maqp.safety.ground_truth", "maqp.weights.identity", "maqp.resolvers",
+                                    "maqp.adapt.pqgd"])
 def test_module_doctests(module: str) -> None:
     res = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
     assert res.failed == 0 and res.attempted > 0

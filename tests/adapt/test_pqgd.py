@@ -152,3 +152,24 @@ def test_pqgd_through_a_network_run_at_a_reduced_input_scale() -> None:
     m4 = mask.expand_as(x)
     assert torch.equal(out[~m4], x[~m4]) and float((out - x).abs()[m4].max()) > 0
     assert bool((_masked_quality(net, out, mask) > _masked_quality(net, x, mask)).all())
+
+
+def test_pqgd_class_is_the_functional_form_with_a_config() -> None:
+    from maqp.adapt import PQGD, PQGDConfig
+    from maqp.adapt.pqgd import pqgd_from_config
+
+    net = TinyNet(seed=5).eval().requires_grad_(False)
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(2, 4, 16, 16, generator=g)
+    mask = torch.zeros(2, 1, 16, 16, dtype=torch.bool)
+    mask[:, :, 4:11, 3:9] = True
+    cfg = PQGDConfig(eps=0.03, alpha=0.01, iterations=3, alpha_rgb=0.0)
+    out = PQGD(net, cfg)(x, mask)
+    assert torch.equal(out, pqgd(net, x, mask, eps=0.03, alpha=0.01, iterations=3, alpha_rgb=0.0))
+    assert torch.equal(out, pqgd_from_config(net, x, mask, cfg))
+    assert torch.equal(out[:, 1:], x[:, 1:])  # alpha_rgb 0 freezes RGB
+    assert "PQGD(TinyNet" in repr(PQGD(net, cfg))
+    with pytest.raises(ConfigError, match="PQGDConfig"):
+        PQGD(net, {"eps": 0.1})  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="iterations"):
+        PQGD(net, PQGDConfig(iterations=-1))(x, mask)

@@ -151,6 +151,50 @@ def pqgd_update(
     return torch.where(m, out, x0).detach()
 
 
+class PQGD:
+    """Plain PQGD (torchattacks style, the shape of :class:`maqp.adapt.GLMBS`): settings in, ``__call__`` refines.
+
+    ``model`` is used as is (gradients are taken with respect to the input only); the caller freezes it
+    (``eval()``, ``requires_grad_(False)``: :func:`maqp.patch.freeze`).
+
+    >>> import torch
+    >>> conv = torch.nn.Conv2d(4, 1, 3, padding=1).eval().requires_grad_(False)
+    >>> net = lambda x: (conv(x),)                     # a grasp network returns (pos, cos, sin, width)
+    >>> x, mask = torch.rand(2, 4, 8, 8), torch.zeros(2, 1, 8, 8, dtype=torch.bool)
+    >>> mask[:, :, 2:5, 2:5] = True
+    >>> x2 = PQGD(net, PQGDConfig(iterations=2))(x, mask)
+    >>> bool((x2 == x)[~mask.expand_as(x)].all()), bool(((x2 - x).abs() <= 8 / 255 + 1e-6).all())
+    (True, True)
+    """
+
+    def __init__(self, model: nn.Module, config: PQGDConfig | None = None) -> None:
+        self.model = model
+        self.config = config if config is not None else PQGDConfig()
+        if not isinstance(self.config, PQGDConfig):
+            raise ConfigError(f"PQGD: config must be a PQGDConfig, got {type(self.config).__name__}")
+
+    def __repr__(self) -> str:
+        return f"PQGD({type(self.model).__name__}, {self.config})"
+
+    def __call__(self, x_adv: torch.Tensor, mask: torch.Tensor, eps_map: torch.Tensor | None = None) -> torch.Tensor:
+        """Refine the patched input ``x_adv`` (N×C×H×W) inside ``mask`` (N×1×H×W) with ``config.iterations`` sign
+        steps. ``eps_map`` (broadcastable to N×C×H×W) overrides ``config.eps`` per pixel/channel. Returns x''_N
+        (detached); ``x_adv`` is not modified."""
+        cfg = self.config
+        if cfg.iterations < 0:
+            raise ConfigError(f"pqgd: iterations must be >= 0, got {cfg.iterations}")
+        value_clip = tuple(cfg.value_clip) if isinstance(cfg.value_clip, list) else cfg.value_clip
+        x0 = x_adv.detach()
+        steps = channel_steps(x0.shape[1], cfg.alpha, cfg.alpha_depth, cfg.alpha_rgb, x0.device, x0.dtype)
+        bound = eps_map if eps_map is not None else cfg.eps
+        m = _mask4(mask, x0)
+        x = x0
+        for _ in range(cfg.iterations):
+            g, _ = quality_gradient(self.model, x, m, cfg.loss_mean, cfg.norm_eps)
+            x = pqgd_update(x, x0, torch.sign(g), m, steps, bound, value_clip)
+        return x
+
+
 def pqgd(
     model: nn.Module,
     x_adv: torch.Tensor,
@@ -165,36 +209,17 @@ def pqgd(
     loss_mean: str = "mask",
     norm_eps: float = 1e-8,
 ) -> torch.Tensor:
-    """Refine the patched input ``x_adv`` (N×C×H×W) inside ``mask`` (N×1×H×W) with ``iterations`` sign steps.
+    """Functional form: ``PQGD(model, PQGDConfig(eps, alpha, iterations, ...))(x_adv, mask, eps_map)``.
 
     ``eps_map`` (broadcastable to N×C×H×W) overrides the scalar ``eps`` per pixel/channel. Returns x''_N
     (detached); ``x_adv`` is not modified. The caller freezes the model (``eval()``, ``requires_grad_(False)``).
     """
-    if iterations < 0:
-        raise ConfigError(f"pqgd: iterations must be >= 0, got {iterations}")
-    x0 = x_adv.detach()
-    steps = channel_steps(x0.shape[1], alpha, alpha_depth, alpha_rgb, x0.device, x0.dtype)
-    bound = eps_map if eps_map is not None else eps
-    m = _mask4(mask, x0)
-    x = x0
-    for _ in range(iterations):
-        g, _ = quality_gradient(model, x, m, loss_mean, norm_eps)
-        x = pqgd_update(x, x0, torch.sign(g), m, steps, bound, value_clip)
-    return x
+    cfg = PQGDConfig(eps=eps, alpha=alpha, iterations=iterations, alpha_depth=alpha_depth,  # type: ignore[arg-type]
+                     alpha_rgb=alpha_rgb, value_clip=value_clip, loss_mean=loss_mean,  # type: ignore[arg-type]
+                     norm_eps=norm_eps)
+    return PQGD(model, cfg)(x_adv, mask, eps_map)
 
 
 def pqgd_from_config(model: nn.Module, x_adv: torch.Tensor, mask: torch.Tensor, config: PQGDConfig) -> torch.Tensor:
-    """:func:`pqgd` with the settings of a :class:`PQGDConfig`."""
-    return pqgd(
-        model,
-        x_adv,
-        mask,
-        eps=config.eps,
-        alpha=config.alpha,
-        iterations=config.iterations,
-        alpha_depth=config.alpha_depth,
-        alpha_rgb=config.alpha_rgb,
-        value_clip=tuple(config.value_clip) if isinstance(config.value_clip, list) else config.value_clip,
-        loss_mean=config.loss_mean,
-        norm_eps=config.norm_eps,
-    )
+    """:func:`pqgd` with the settings of a :class:`PQGDConfig` (``PQGD(model, config)(x_adv, mask)``)."""
+    return PQGD(model, config)(x_adv, mask)
