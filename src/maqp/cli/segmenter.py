@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 
+from maqp.cli import defaults as D
 from maqp.cli._common import MaqpError, fail, print_json
 
 segmenter_app = typer.Typer(help="Hand segmenters: train the small ONNX-exportable network.", no_args_is_help=True)
@@ -31,13 +32,13 @@ def train(
                                           "(as --hands-split of safety-eval), train on that part only."),
     folder_split_seed: int = typer.Option(0, "--folder-split-seed", help="Seed of the photo split."),
     folder_repeat: int = typer.Option(4, "--folder-repeat", min=1, help="Folder images repeated per epoch."),
-    epochs: int = typer.Option(12, "--epochs", min=1),
-    batch_size: int = typer.Option(8, "--batch-size", min=1),
-    lr: float = typer.Option(3e-3, "--lr"),
+    epochs: int = typer.Option(12, "--epochs", min=1, help="Passes over the training images."),
+    batch_size: int = typer.Option(8, "--batch-size", min=1, help="Images per optimiser step."),
+    lr: float = typer.Option(3e-3, "--lr", help="Peak learning rate of Adam's one-cycle schedule."),
     width: int = typer.Option(16, "--width", min=4, help="Channels of the first U-Net level."),
     input_size: str = typer.Option("128,224", "--input-size", help="Network input H,W (multiples of 8)."),
-    seed: int = typer.Option(0, "--seed", min=0),
-    threads: int = typer.Option(0, "--threads", min=0, help="torch CPU threads (0 = default)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the initialisation, order and augmentation."),
+    threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print the sidecar (config, history, metrics) as JSON."),
 ) -> None:
     """Train the TinyHandUNet on synthetic hand scenes (+ your folder), export it to ONNX, write its model card.
@@ -56,6 +57,7 @@ def train(
                              synthetic_seed=synthetic_seed, folder=None if folder is None else str(folder),
                              folder_stems=stems, folder_repeat=folder_repeat, epochs=epochs, batch_size=batch_size,
                              lr=lr, seed=seed, threads=threads)
+        D.apply_threads(threads)  # 0: the free cores, as every command
         meta = train_segmenter(cfg, out, progress=lambda s: typer.echo(s, err=True))
         if json_out:
             print_json(meta)
