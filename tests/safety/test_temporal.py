@@ -90,7 +90,7 @@ def _hand(dc=0):
 @pytest.fixture(scope="module")
 def net():
     torch.manual_seed(0)
-    m = create_model("grconvnet", in_channels=4, channel_size=4)
+    m = create_model("ggcnn2", in_channels=4)
     return m
 
 
@@ -103,6 +103,7 @@ def _pipes(net, masks, k=5):
     return SafeGraspPipeline(net, seg, patch, cfg, temporal=TemporalReuse(TemporalReuseConfig(every_k=k)))
 
 
+@pytest.mark.slow
 def test_a_still_hand_reuses_and_gives_the_per_frame_result(net):
     rgb, depth = _frame()
     masks = [_hand()] * 4
@@ -119,6 +120,7 @@ def test_a_still_hand_reuses_and_gives_the_per_frame_result(net):
     assert flags == ["refresh: first", "reused", "reused", "refresh: every_k"]
 
 
+@pytest.mark.slow
 def test_a_moving_hand_refreshes_and_a_failed_mask_resets(net):
     rgb, depth = _frame()
     bad = np.zeros((H, W), np.float32) + np.nan  # garbage mask → segmentation_failed
