@@ -41,6 +41,7 @@ def test_help_renders_every_character_and_every_option_has_help(path):
     assert not re.search(r"\S \.(\s|$)", text), [ln for ln in text.splitlines() if re.search(r"\S \.(\s|$)", ln)]
     assert "  ." not in text
     assert "<bool>" not in text, "flags must not be tagged with a value type"
+    assert "list[" not in text, "a repeatable option takes one value per occurrence: name it (metavar)"
     missing = [p.opts[-1] if p.opts else p.name for p in cmd.params
                if not getattr(p, "hidden", False) and not (getattr(p, "help", None) or "").strip()]
     assert not missing, f"maqp {' '.join(path)}: options without help: {missing}"

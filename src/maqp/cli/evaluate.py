@@ -82,7 +82,7 @@ def register(app: typer.Typer) -> None:
                                               "training normalisation)."),
         batch_size: int = typer.Option(8, "--batch-size", min=1, help="Images per forward pass."),
         device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
-        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt",
+        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", metavar="KEY=VALUE",
                                                      help="Extra dataset option KEY=VALUE (repeatable), e.g. "
                                                           "num_scenes=200."),
         figures: Optional[Path] = typer.Option(None, "--figures",

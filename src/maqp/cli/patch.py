@@ -232,7 +232,8 @@ def register(app: typer.Typer) -> None:
         tensorboard: bool = typer.Option(True, "--tensorboard/--no-tensorboard",
                                           help="Write TensorBoard scalars to OUT/tb."),
         progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),
-        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", help="Dataset option KEY=VALUE."),
+        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", metavar="KEY=VALUE",
+                                                     help="Dataset option KEY=VALUE (repeatable)."),
         as_json: bool = typer.Option(False, "--json", help="Print a JSON summary at the end."),
     ) -> None:
         """Train an HDPOS patch pair for a frozen network on a dataset's train split (seeded 90/10).
@@ -408,7 +409,8 @@ def register(app: typer.Typer) -> None:
         threads: int = typer.Option(D.THREADS, "--threads", min=0, help=D.THREADS_HELP),
         channels_last: bool = typer.Option(True, "--channels-last/--no-channels-last",
                                            help="Run the network in channels_last (faster on CPU)."),
-        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", help="Dataset option KEY=VALUE (repeatable)."),
+        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", metavar="KEY=VALUE",
+                                                     help="Dataset option KEY=VALUE (repeatable)."),
         out_json: Optional[Path] = typer.Option(None, "--out", help="Also write the JSON result to this file."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
         progress: bool = typer.Option(True, "--progress/--no-progress", help=D.PROGRESS_HELP),

@@ -20,7 +20,7 @@ def register(app: typer.Typer) -> None:
                                    help="smoke (minutes, CI) | cpu (hours on 2 cores) | paper (50 × 1000 steps, GPU)."),
         tables: str = typer.Option("1,2,3,4,5", "--tables", "-t", help="Comma-separated paper tables (1-5)."),
         weights: Optional[list[str]] = typer.Option(
-            None, "--weights", "-w",
+            None, "--weights", "-w", metavar="NAME=PATH",
             help="NAME=PATH weights of a paper row (ggcnn, ggcnn2, grconvnet, fcgnet, seresunet); repeatable. "
                  "PATH may be zoo:NAME."),
         weights_dir: Optional[Path] = typer.Option(

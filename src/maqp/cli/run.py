@@ -195,7 +195,7 @@ def register(app: typer.Typer) -> None:
                                                   "forward per frame with a hand)."),
         allow_other_network: bool = typer.Option(False, "--allow-other-network",
                                                  help="Accept a patch trained on other weights."),
-        source_opt: Optional[list[str]] = typer.Option(None, "--source-opt",
+        source_opt: Optional[list[str]] = typer.Option(None, "--source-opt", metavar="KEY=VALUE",
                                                        help="KEY=VALUE option of the source (repeatable)."),
         fps: Optional[float] = typer.Option(None, "--fps", help="Video frame rate (default: the source's or 6)."),
         progress: bool = typer.Option(True, "--progress/--no-progress",

@@ -167,7 +167,7 @@ def register(app: typer.Typer) -> None:
                                                        help="Save the resume state every N steps [100]."),
         num_scenes: Optional[int] = typer.Option(None, "--num-scenes", min=1,
                                                  help="Synthetic dataset: number of scenes."),
-        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt",
+        data_opt: Optional[list[str]] = typer.Option(None, "--data-opt", metavar="KEY=VALUE",
                                                      help="Extra dataset option KEY=VALUE (repeatable)."),
         replica_digest_dir: Optional[Path] = typer.Option(None, "--replica-digest-dir", hidden=True),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, no log lines."),
