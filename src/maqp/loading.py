@@ -26,6 +26,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from maqp.core.patchpair import CHANNEL_MODALITIES, channels_name  # noqa: F401 - re-exported
 from maqp.errors import WeightsError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -33,24 +34,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from maqp.patch import PatchPair
 
 __all__ = ["LoadedNetwork", "load_network", "load_patch", "check_patch_fits", "channels_name", "CHANNEL_MODALITIES"]
-
-#: the input modalities of a network by its number of input channels
-CHANNEL_MODALITIES = {4: "rgbd", 1: "depth", 3: "rgb"}
-
-
-def channels_name(in_channels: int) -> str:
-    """``4 → 'rgbd'``, ``1 → 'depth'``, ``3 → 'rgb'``; ConfigError for any other channel count.
-
-    >>> channels_name(4)
-    'rgbd'
-    """
-    from maqp.errors import ConfigError
-
-    ch = CHANNEL_MODALITIES.get(int(in_channels))
-    if ch is None:
-        raise ConfigError(f"networks with {in_channels} input channels are not supported (1 depth, 3 rgb, 4 rgbd)")
-    return ch
-
 
 @dataclass
 class LoadedNetwork:

@@ -13,8 +13,8 @@ import torch
 
 from maqp.errors import ConfigError, DataError
 
-__all__ = ["Init", "Modalities", "INITS", "MODALITIES", "check_choice", "modality_channels", "modalities_for",
-           "PatchPair"]
+__all__ = ["Init", "Modalities", "INITS", "MODALITIES", "CHANNEL_MODALITIES", "channels_name", "check_choice",
+           "modality_channels", "modalities_for", "PatchPair"]
 
 Init = Literal["hdpos", "uniform"]
 Modalities = Literal["rgbd", "rgb", "depth"]
@@ -41,6 +41,23 @@ def modality_channels(in_channels: int) -> tuple[list[int], list[int]]:
     if in_channels == 3:
         return [], [0, 1, 2]
     raise ConfigError(f"in_channels={in_channels}: a patch needs a 1- (depth), 3- (RGB) or 4-channel (RGBD) input")
+
+
+#: the input modalities of a network by its number of input channels (depth first: DESIGN.md)
+CHANNEL_MODALITIES = {4: "rgbd", 1: "depth", 3: "rgb"}
+
+
+def channels_name(in_channels: int) -> str:
+    """``4 → 'rgbd'``, ``1 → 'depth'``, ``3 → 'rgb'`` (a network's modalities, a dataset's ``channels``);
+    ConfigError for any other channel count.
+
+    >>> channels_name(4), channels_name(1)
+    ('rgbd', 'depth')
+    """
+    ch = CHANNEL_MODALITIES.get(int(in_channels))
+    if ch is None:
+        raise ConfigError(f"networks with {in_channels} input channels are not supported (use 1, 3 or 4)")
+    return ch
 
 
 def modalities_for(in_channels: int, modalities: str) -> tuple[bool, bool]:
