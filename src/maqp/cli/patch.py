@@ -138,10 +138,9 @@ def load_split(
     """A dataset split (seeded 90/10, seed 123) matched to the network; augmented (rot/zoom, seeded) on request."""
     from maqp.data import DataConfig, create_dataset
 
-    channels = {4: "rgbd", 1: "depth", 3: "rgb"}.get(in_channels)
-    if channels is None:
-        raise MaqpError(f"networks with {in_channels} input channels are not supported")
-    cfg = DataConfig(input_size=size, channels=channels, random_rotate=augment, random_zoom=augment,
+    from maqp.core.patchpair import channels_name
+
+    cfg = DataConfig(input_size=size, channels=channels_name(in_channels), random_rotate=augment, random_zoom=augment,
                      seed=seed if augment else None)
     return create_dataset(dataset, root=root, split=split, config=cfg, **(opts or {}))
 
