@@ -46,11 +46,10 @@ def parse_data_options(items: list[str] | None) -> dict:
 
 
 def channels_for(in_channels: int) -> str:
-    """Dataset channel selection matching a network's input channel count."""
-    mapping = {4: "rgbd", 1: "depth", 3: "rgb"}
-    if in_channels not in mapping:
-        raise MaqpError(f"networks with {in_channels} input channels are not supported (use 1, 3 or 4)")
-    return mapping[in_channels]
+    """Dataset channel selection matching a network's input channel count (:func:`maqp.core.channels_name`)."""
+    from maqp.core.patchpair import channels_name
+
+    return channels_name(in_channels)
 
 
 def load_model_and_dataset(arch: Optional[str], weights: Path, dataset: str, root: Optional[Path], split: str,
