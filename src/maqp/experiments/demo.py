@@ -363,10 +363,9 @@ class DemoPlan:
 
 
 def _channels_name(in_channels: int) -> str:
-    ch = {4: "rgbd", 1: "depth", 3: "rgb"}.get(int(in_channels))
-    if ch is None:
-        raise ConfigError(f"networks with {in_channels} input channels are not supported")
-    return ch
+    from maqp.core.patchpair import channels_name
+
+    return channels_name(in_channels)
 
 
 def _resolve_network(cfg: DemoConfig) -> tuple[Any, dict[str, Any]]:
