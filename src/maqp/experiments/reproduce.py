@@ -738,7 +738,9 @@ def _pct(v: float | None) -> float | None:
 
 
 def _channels(in_channels: int) -> str:
-    return {4: "rgbd", 1: "depth", 3: "rgb"}[in_channels]
+    from maqp.core.patchpair import channels_name
+
+    return channels_name(in_channels)
 
 
 class _Runner:
