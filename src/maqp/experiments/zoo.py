@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from maqp.core.patchpair import channels_name
 from maqp.data.cornell import CornellDataset, parse_cornell_rects
 from maqp.errors import ConfigError, DataError
 
@@ -36,7 +37,6 @@ __all__ = ["crop_scene_folder", "SceneFolderDataset", "HandGraspResult", "hand_g
            "evaluate_zoo", "zoo_train_config", "train_zoo_model", "ZooTrainResult", "export_zoo_weights", "channels_last_model",
            "autocast_model", "model_card"]
 
-_CHANNELS = {4: "rgbd", 1: "depth", 3: "rgb"}
 _AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -191,7 +191,7 @@ def heldout_dataset(kind: str, model: nn.Module, num: int = 200, root: str | os.
     cfg = getattr(model, "config", None)
     if cfg is None:
         raise ConfigError("the model has no .config: load it with maqp.weights.load_model")
-    dc = DataConfig(input_size=int(cfg.input_size), channels=_CHANNELS[int(cfg.in_channels)])
+    dc = DataConfig(input_size=int(cfg.input_size), channels=channels_name(cfg.in_channels))
     if root is not None:
         ds = SceneFolderDataset(root, dc)
         if len(ds) < num:
