@@ -153,3 +153,19 @@ def print_json(obj: Any) -> None:
 
     sys.stdout.write(json.dumps(obj, default=default) + "\n")
     sys.stdout.flush()
+
+
+def parse_kv(items: list[str] | None, name: str = "--data-opt") -> dict[str, Any]:
+    """``["num_scenes=200", "clutter=true", "tag=a"]`` → ``{"num_scenes": 200, "clutter": True, "tag": "a"}``: the
+    repeatable ``KEY=VALUE`` options of every command (a value that parses as JSON is decoded, else kept as text);
+    MaqpError naming the option ``name`` for an item without ``=``."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise MaqpError(f"{name} expects KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
