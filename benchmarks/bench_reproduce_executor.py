@@ -61,6 +61,27 @@ def _diff(a: object, b: object, path: str = "") -> list[str]:
     return [] if a == b else [f"{path}: {str(a)[:60]} != {str(b)[:60]}"]
 
 
+def _compare(doc: dict, work: Path, names: list[str]) -> None:
+    """Record identity and wall-time ratio of every run against ``serial`` (and ``ray`` against ``serial1``: the
+    same torch thread count per process; the ``command`` field then differs by ``--threads 1`` only)."""
+    res = doc["runs"]
+    recs = {n: _records(work / n, [str(work / f"{n}_work"), str(work / n)]) for n in names}
+    for name in names:
+        if name == "serial":
+            continue
+        d = _diff(recs["serial"], recs[name])
+        res[name]["records_identical_to_serial"] = not d
+        res[name]["n_record_differences"] = len(d)
+        res[name]["record_differences"] = sorted(d)[:20]
+        res[name]["speedup_vs_serial"] = res["serial"]["wall_s"] / res[name]["wall_s"]
+    if "serial1" in names and "ray" in names:
+        d = _diff(recs["serial1"], recs["ray"])
+        res["ray"]["differences_vs_serial1"] = sorted({x.split(": ")[0].split(".json")[-1] for x in d})
+        res["ray"]["identical_to_serial1_except"] = sorted({x.split(": ")[0].split("/")[-1] for x in d})
+        res["ray"]["speedup_vs_serial1"] = res["serial1"]["wall_s"] / res["ray"]["wall_s"]
+    doc["n_ok_records"] = sum(1 for v in recs["serial"].values() if isinstance(v, dict) and v.get("status") == "ok")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--budget", default="smoke")
@@ -68,8 +89,16 @@ def main() -> None:
     ap.add_argument("--serial-threads1", action="store_true", help="also time the serial run with --threads 1")
     ap.add_argument("--extra", default="", help="more maqp reproduce options, e.g. '--no-zoo'")
     ap.add_argument("--json", default=None, help="write the figures here too")
+    ap.add_argument("--compare-only", action="store_true",
+                    help="no runs: compare the records of the folders in --work again (wall times from --json)")
     args = ap.parse_args()
     work = Path(args.work)
+    if args.compare_only:
+        doc = json.loads(Path(args.json).read_text())
+        _compare(doc, work, list(doc["runs"]))
+        print(json.dumps(doc, indent=1))
+        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+        return
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     maqp = str(Path(sys.executable).with_name("maqp"))
@@ -88,21 +117,13 @@ def main() -> None:
         if p.returncode != 0:
             sys.exit(f"{' '.join(cmd)} failed ({p.returncode}):\n{p.stderr[-3000:]}")
         res[name] = {"wall_s": wall, "command": " ".join(["maqp", *cmd[1:]]).replace(str(work), "WORK"),
-                     "last_line": p.stdout.strip().splitlines()[-1] if p.stdout.strip() else ""}
+                     "last_line": (p.stdout.strip().splitlines()[-1] if p.stdout.strip() else "").replace(
+                         str(work), "WORK")}
         print(f"{name}: {wall:.1f} s  ({res[name]['last_line']})", flush=True)
     load1 = os.getloadavg()
-    ref = _records(work / "serial", [str(work / "serial_work"), str(work / "serial")])
-    for name in runs:
-        if name == "serial":
-            continue
-        got = _records(work / name, [str(work / f"{name}_work"), str(work / name)])
-        d = _diff(ref, got)
-        res[name]["records_identical_to_serial"] = not d
-        res[name]["record_differences"] = d[:20]
-        res[name]["speedup_vs_serial"] = res["serial"]["wall_s"] / res[name]["wall_s"]  # type: ignore[operator]
     doc = {"budget": args.budget, "cpu": _cpu(), "cpu_count": os.cpu_count(), "load_before": load0,
-           "load_after": load1, "python": platform.python_version(), "runs": res,
-           "n_ok_records": sum(1 for v in ref.values() if isinstance(v, dict) and v.get("status") == "ok")}
+           "load_after": load1, "python": platform.python_version(), "runs": res}
+    _compare(doc, work, list(runs))
     print(json.dumps(doc, indent=1))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
