@@ -18,8 +18,8 @@ from typing import Optional
 
 import typer
 
-from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, prepare_output_dir, print_json,
-                              with_one_line_warnings)
+from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, parse_kv, prepare_output_dir,
+                              print_json, with_one_line_warnings)
 from maqp.cli.defaults import PROGRESS_HELP
 
 _FIGURE = re.compile(r"^\d{4,}_(ok|fail)\.png$")
@@ -30,19 +30,8 @@ def _is_figure(p: Path) -> bool:
 
 
 def parse_data_options(items: list[str] | None) -> dict:
-    """``["num_scenes=200", "clutter=true"]`` -> ``{"num_scenes": 200, "clutter": True}`` (JSON-ish values)."""
-    import json
-
-    out: dict = {}
-    for item in items or []:
-        if "=" not in item:
-            raise MaqpError(f"--data-opt expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
+    """``["num_scenes=200", "clutter=true"]`` -> ``{"num_scenes": 200, "clutter": True}`` (:func:`parse_kv`)."""
+    return parse_kv(items, "--data-opt")
 
 
 def channels_for(in_channels: int) -> str:
