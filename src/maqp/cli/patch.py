@@ -11,7 +11,7 @@ from typing import Any, Optional
 import typer
 
 from maqp.cli import defaults as D
-from maqp.cli._common import MaqpError, fail, print_json
+from maqp.cli._common import MaqpError, fail, parse_kv, print_json
 from maqp.interrupt import EXIT_INTERRUPTED
 
 
@@ -45,16 +45,7 @@ def _range(text: str, name: str) -> tuple[float, float]:
 
 
 def _data_opts(items: Optional[list[str]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise MaqpError(f"--data-opt expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
+    return parse_kv(items, "--data-opt")
 
 
 def _hand_config(length: str, over_prob: float, dilate_px: int):
