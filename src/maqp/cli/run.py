@@ -27,7 +27,7 @@ from typing import Any, Optional
 import typer
 
 from maqp.cli import defaults as D
-from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, prepare_output_dir,
+from maqp.cli._common import (MaqpError, check_output_dir, fail, fail_os, parse_kv, prepare_output_dir,
                               print_json, with_one_line_warnings)
 
 logger = logging.getLogger(__name__)
@@ -45,16 +45,7 @@ def _pair(text: str, name: str) -> tuple[float, float]:
 
 
 def _kv(items: Optional[list[str]], name: str) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise MaqpError(f"{name} expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
+    return parse_kv(items, name)
 
 
 class _GroundTruth:
