@@ -10,7 +10,7 @@ from typing import Any, Optional
 
 import typer
 
-from maqp.cli._common import MaqpError, fail, fail_os, print_json, with_one_line_warnings
+from maqp.cli._common import MaqpError, fail, fail_os, parse_kv, print_json, with_one_line_warnings
 from maqp.cli.defaults import PROGRESS_HELP
 from maqp.interrupt import EXIT_INTERRUPTED
 
@@ -30,18 +30,7 @@ _HELP = (
 
 
 def _parse_data_opts(items: list[str] | None) -> dict[str, Any]:
-    import json
-
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise MaqpError(f"--data-opt expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
+    return parse_kv(items, "--data-opt")
 
 
 _FLAG = {"checkpoint_every_steps": "--checkpoint-every"}
