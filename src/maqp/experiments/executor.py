@@ -125,16 +125,20 @@ class ReproduceWorker:
 
 
 def dispatch(make_actor: Callable[[], Any], n_actors: int, items: list[Any], method: str,
-             say: Callable[[str], None], retries: int = 1, on_lost: Callable[[Any, str], None] | None = None
-             ) -> dict[Any, str]:
+             say: Callable[[str], None], retries: int = 1, on_lost: Callable[[Any, str], None] | None = None,
+             pool: list[Any] | None = None) -> dict[Any, str]:
     """Run ``actor.<method>(item)`` for every item on a pool of ``n_actors`` actors; returns item -> status.
 
     A call returning ``('failed', logs)`` or raising (the actor died: a fresh one replaces it) is retried up to
-    ``retries`` times; ``on_lost(item, reason)`` records an item whose actor died on its last try.
+    ``retries`` times; ``on_lost(item, reason)`` records an item whose actor died on its last try. ``pool``: actors
+    to use (and keep: the list holds the live ones afterwards, replacements included); without it the actors are
+    made here and killed at the end.
     """
     ray = require_ray()
-    actors = [make_actor() for _ in range(max(1, min(n_actors, len(items))))]
-    idle = list(actors)
+    own = pool is None
+    if pool is None:
+        pool = [make_actor() for _ in range(max(1, min(n_actors, len(items))))]
+    idle = list(pool)
     queue = [(it, 0) for it in items]
     pending: dict[Any, tuple[Any, Any, int]] = {}
     status: dict[Any, str] = {}
@@ -154,7 +158,10 @@ def dispatch(make_actor: Callable[[], Any], n_actors: int, items: list[Any], met
                 ray.kill(a)
             except Exception:  # noqa: BLE001
                 pass
+            if a in pool:
+                pool.remove(a)
             a = make_actor()
+            pool.append(a)
             if attempt >= retries and on_lost is not None:
                 on_lost(it, logs[0])
         for line in logs:
@@ -165,11 +172,12 @@ def dispatch(make_actor: Callable[[], Any], n_actors: int, items: list[Any], met
             queue.append((it, attempt + 1))
             continue
         status[it] = st
-    for a in idle:
-        try:
-            ray.kill(a)
-        except Exception:  # noqa: BLE001
-            pass
+    if own:
+        for a in pool:
+            try:
+                ray.kill(a)
+            except Exception:  # noqa: BLE001
+                pass
     return status
 
 
@@ -209,8 +217,9 @@ def run_jobs_ray(plan: Any, runner: Any, jobs: list[Any], say: Callable[[str], N
             return Worker.remote(config, threads)
 
         keys = sorted({k for j in jobs if (k := patch_key(j)) is not None})
+        pool = [make() for _ in range(max(1, min(n, len(jobs))))]  # one pool for both phases: warm caches
         t0 = time.perf_counter()
-        pstat = dispatch(make, n, keys, "patch", say, retries=0)
+        pstat = dispatch(make, n, keys, "patch", say, retries=0, pool=pool)
         say(f"ray: {len(keys)} patch(es) in {time.perf_counter() - t0:.1f} s")
         ready = [j for j in jobs if pstat.get(patch_key(j), "ok") == "ok"]
         later = [j for j in jobs if j not in ready]
@@ -221,7 +230,12 @@ def run_jobs_ray(plan: Any, runner: Any, jobs: list[Any], say: Callable[[str], N
             doc["status"] = "failed"
             _write_json(by_key[key].path(plan.out), doc)
 
-        status = dispatch(make, n, [j.key for j in ready], "run", say, retries=1, on_lost=lost)
+        status = dispatch(make, n, [j.key for j in ready], "run", say, retries=1, on_lost=lost, pool=pool)
+        for a in pool:
+            try:
+                ray.kill(a)
+            except Exception:  # noqa: BLE001
+                pass
         for j in later:  # their patch failed on a worker: once more here, where the failure is recorded
             status[j.key] = execute_job(plan, runner, j, say)
         failed = [k for k, s in status.items() if s != "ok"]
