@@ -101,6 +101,7 @@ class _Flaky:
         return "ok", [f"{item}: ok"]
 
 
+@pytest.mark.slow
 def test_dispatch_retries_once_and_replaces_a_dead_worker(tmp_path: Path, local_ray) -> None:
     from maqp.experiments.executor import dispatch
 
