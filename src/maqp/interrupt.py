@@ -2,8 +2,9 @@
 
 The first SIGINT only sets :attr:`GracefulInterrupt.requested` and says so on stderr; the loop finishes the step it
 is in, writes its checkpoint (atomically) and returns, printing what it saved and the command that resumes. A second
-SIGINT exits at once with status 130 (nothing is half-written: every checkpoint file goes through a temporary file
-and a rename). Outside the main thread (where Python cannot install signal handlers), or when disabled, it does
+SIGINT exits at once with status 130 under the ``maqp`` command line (nothing is half-written: every checkpoint file
+goes through a temporary file and a rename); called from Python (a script, a notebook: Python's own SIGINT handler
+was in place) it raises :class:`KeyboardInterrupt` instead, so the kernel survives. Outside the main thread (where Python cannot install signal handlers), or when disabled, it does
 nothing and ``requested`` stays False.
 """
 
@@ -37,6 +38,9 @@ class GracefulInterrupt:
 
     def _handler(self, signum: int, frame: Any) -> None:
         if self.requested:
+            if self._previous is signal.default_int_handler:  # Python / a notebook: stop as Ctrl-C always does
+                signal.signal(signal.SIGINT, self._previous)
+                raise KeyboardInterrupt
             sys.stderr.write("\ninterrupt: second Ctrl-C, exiting now (the last saved checkpoint is kept)\n")
             sys.stderr.flush()
             os._exit(EXIT_INTERRUPTED)

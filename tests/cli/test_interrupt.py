@@ -75,22 +75,31 @@ def test_ctrl_c_in_patch_train_saves_the_step_and_resume_continues_from_it(tmp_p
     assert s2["resumed_from"] == step and s2["steps"] == 120
 
 
-@pytest.mark.slow
-def test_a_second_ctrl_c_exits_at_once(tmp_path):
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    p = subprocess.Popen([sys.executable, "-c", "import time\nfrom maqp.interrupt import GracefulInterrupt\n"
-                          "with GracefulInterrupt('the sleep') as g:\n    print('ready', flush=True)\n"
-                          "    time.sleep(60)\n"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+def _sleeper(cli: bool) -> subprocess.Popen:
+    code = ("import signal, time\nfrom maqp.interrupt import GracefulInterrupt\n"
+            + ("signal.signal(signal.SIGINT, lambda s, f: None)\n" if cli else "")  # the CLI's own handler
+            + "with GracefulInterrupt('the sleep') as g:\n    print('ready', flush=True)\n    time.sleep(60)\n")
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+@pytest.mark.parametrize("cli", [True, False], ids=["cli", "python"])
+def test_a_second_ctrl_c_exits_at_once(cli):
+    p = _sleeper(cli)
     assert p.stdout.readline().strip() == "ready"
     p.send_signal(signal.SIGINT)
     time.sleep(0.5)
     assert p.poll() is None  # the first one only asks
     t = time.monotonic()
     p.send_signal(signal.SIGINT)
-    assert p.wait(timeout=10) == 130 and time.monotonic() - t < 5
+    rc = p.wait(timeout=10)
+    assert time.monotonic() - t < 5
     err = p.stderr.read()
-    assert "finishing the sleep" in err and "second Ctrl-C" in err
+    assert "finishing the sleep" in err
+    if cli:  # under maqp: exit 130 at once
+        assert rc == 130 and "second Ctrl-C" in err
+    else:  # from Python (a notebook kernel must survive): KeyboardInterrupt, as Ctrl-C always gives
+        assert rc == -signal.SIGINT and "KeyboardInterrupt" in err  # an uncaught one ends Python by SIGINT
 
 
 @pytest.mark.slow
