@@ -10,7 +10,6 @@ holds every setting (format ``maqp-patch/1``). A directory written by :func:`maq
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -31,6 +30,7 @@ from maqp.core.patchpair import (  # noqa: F401 - moved below maqp.patch and maq
     modality_channels,
 )
 from maqp.errors import ConfigError, DataError
+from maqp.weights.io import sha256_file  # noqa: F401 - the one file hash (re-exported as maqp.patch.sha256_file)
 
 PATCH_FORMAT = "maqp-patch/1"
 PATCH_FILE = "patch.safetensors"
@@ -72,18 +72,6 @@ def init_patches(
 
 
 # ---------------------------------------------------------------------------------------------------------- I/O
-
-
-def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file (the network identity recorded in a patch sidecar)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                break
-            h.update(b)
-    return h.hexdigest()
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
