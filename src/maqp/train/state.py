@@ -14,7 +14,6 @@ A save writes the tensor file under a new step-numbered name (tmp file + fsync +
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import random
@@ -165,11 +164,9 @@ def _jsonable(v: Any, what: str) -> Any:
 
 # ------------------------------------------------------------------------------------------- save / load
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    from maqp.weights.io import sha256_file  # the one file hash
+
+    return sha256_file(path)
 
 
 def save_state(
