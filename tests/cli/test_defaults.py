@@ -30,6 +30,7 @@ def test_the_library_keeps_the_same_values():
 
     pair = lambda text: tuple(float(v) for v in text.split(","))  # noqa: E731
     assert tuple(SafeGraspConfig().depth_range_m) == pair(D.ROBOT_DEPTH_RANGE)
+    assert SafeGraspConfig().crop == D.PIPELINE_CROP and SafetyEvalConfig().crop == D.BENCHMARK_CROP
     assert tuple(SafetyEvalConfig().depth_range_m) == pair(D.BENCHMARK_DEPTH_RANGE)
     assert SafetyEvalConfig().radius_m == D.UNSAFE_RADIUS_M
     assert D.HELDOUT_SEED_HANDS == HELDOUT_SEEDS["hands"] and D.ZOO_TRAIN_SEED == TRAIN_DATA["seed"]

@@ -41,6 +41,15 @@ BENCHMARK_DEPTH_RANGE_HELP = (
     "Cornell table is about 1 m from the camera, and the benchmark measures where the grasp goes, not whether the "
     "robot reaches it.")
 
+#: ``--crop`` of the deployed pipeline (``maqp run``; :class:`maqp.safety.SafeGraspConfig`)
+PIPELINE_CROP = "center"
+PIPELINE_CROP_HELP = ("Network input from the frame: center (the reference S×S centre crop) | resize (the central "
+                      "square resized to S: the whole view).")
+#: ``safety-eval --crop``: the benchmark's own choice, see the help line
+BENCHMARK_CROP = "dataset"
+BENCHMARK_CROP_HELP = ("dataset (the ground-truth-centred S×S window of the O-ACC protocol, so the hand-free O-ACC "
+                       "matches maqp evaluate) | frame (the full frame through maqp run's --crop center).")
+
 #: unsafe radius around the hand (metres), ``safety-eval --radius-m`` and ``zoo evaluate --radius-m``
 UNSAFE_RADIUS_M = 0.02
 UNSAFE_RADIUS_HELP = "Unsafe radius around the hand in metres: a grasp centre on the hand or within it is unsafe."

@@ -48,27 +48,16 @@ def _kv(items: Optional[list[str]], name: str) -> dict[str, Any]:
     return parse_kv(items, name)
 
 
-class _GroundTruth:
-    """The ``gt`` segmenter: the current synthetic frame's ``meta['hand_mask']`` (through the mask backend, so
-    it is validated like any segmenter output)."""
+def _GroundTruth() -> Any:
+    """The ``gt`` segmenter: the current synthetic frame's ``meta['hand_mask']`` (the stream loop sets ``.frame``),
+    as is (no hole filling: it is exact already), through the mask backend so it is validated like any segmenter
+    output (:class:`maqp.safety.ground_truth.GroundTruthMask`)."""
+    from maqp.safety.ground_truth import GroundTruthMask
 
-    def __init__(self) -> None:
-        from maqp.safety.segmentation import MaskSegmenter, SegmentationError, SegmentationPostprocess
-
-        self.frame: Any = None
-        self._error = SegmentationError
-
-        def fn(rgb: Any, depth: Any) -> Any:
-            m = None if self.frame is None else self.frame.meta.get("hand_mask")
-            if m is None:
-                raise self._error("gt: this frame carries no ground-truth hand mask (use a synthetic source)")
-            return m
-
-        # the ground truth as is: no hole filling (it is exact already)
-        self.segmenter = MaskSegmenter(fn=fn, postprocess=SegmentationPostprocess(fill_holes=False))
+    return GroundTruthMask(fill_holes=False, what="gt")
 
 
-def make_segmenter(spec: str, source_spec: str) -> tuple[Any, _GroundTruth | None]:
+def make_segmenter(spec: str, source_spec: str) -> tuple[Any, Any]:
     """``(segmenter | None, gt helper | None)`` from a ``--segmenter`` spec."""
     from maqp.errors import ConfigError
     from maqp.safety.segmentation import create_segmenter
@@ -103,7 +92,7 @@ def _is_run_output(p: Path) -> bool:
 
 
 def run_stream(pipe: Any, source: Any, out: Path, *, max_frames: int | None = None, video: bool = True,
-               show: bool = False, progress: bool = True, gt: _GroundTruth | None = None,
+               show: bool = False, progress: bool = True, gt: Any = None,
                fps: float | None = None, echo: Any = None, sinks: Sequence[Any] = (),
                overlap: bool = False) -> dict[str, Any]:
     """The stream loop of ``maqp run``: :func:`maqp.safety.stream.run_stream` with messages through typer."""
@@ -142,7 +131,7 @@ def register(app: typer.Typer) -> None:
         video: bool = typer.Option(True, "--video/--no-video", help="Write video.mp4 (or video.gif)."),
         deadline_ms: Optional[float] = typer.Option(None, "--deadline-ms",
                                                     help="Segmentation deadline; a later mask → no grasp."),
-        crop: str = typer.Option("center", "--crop", help="center (reference S×S crop) | resize (square → S)."),
+        crop: str = typer.Option(D.PIPELINE_CROP, "--crop", help=D.PIPELINE_CROP_HELP),
         depth_range: str = typer.Option(D.ROBOT_DEPTH_RANGE, "--depth-range", help=D.ROBOT_DEPTH_RANGE_HELP),
         threshold: float = typer.Option(0.1, "--threshold", help="Quality threshold of a grasp peak."),
         num_grasps: int = typer.Option(1, "--num-grasps", min=1,

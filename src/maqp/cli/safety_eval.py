@@ -65,7 +65,7 @@ def register(app: typer.Typer) -> None:
                                               help="auto (3-D with depth + intrinsics, else px) | 3d | lateral | px."),
         vicinity_px_per_m: float = typer.Option(1000.0, "--vicinity-px-per-m",
                                                 help="Pixel fallback: ring radius px = r × this (2 cm → 20 px)."),
-        crop: str = typer.Option("dataset", "--crop", help="dataset (GT-centred S×S window) | frame (centre crop)."),
+        crop: str = typer.Option(D.BENCHMARK_CROP, "--crop", help=D.BENCHMARK_CROP_HELP),
         segmenter: str = typer.Option("mask", "--segmenter",
                                       help="mask (ground truth) or a segmenter name (classical, onnx, ...)."),
         input_size: Optional[int] = typer.Option(None, "--input-size", min=1, help="Network input S (default: the "
