@@ -700,18 +700,6 @@ def _qacc(plan: DemoPlan, patch: Any, progress: Progress) -> dict[str, Any]:
             "wall_s": time.perf_counter() - t0}
 
 
-class _FrameMask:
-    """The ground-truth hand mask of the current frame, handed to the ``mask`` segmenter backend (``fn=``)."""
-
-    def __init__(self) -> None:
-        self.mask: np.ndarray | None = None
-
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray | None) -> np.ndarray:
-        if self.mask is None or self.mask.shape != rgb.shape[:2]:
-            raise DataError("demo: no ground-truth hand mask set for this frame")
-        return self.mask
-
-
 def _pipelines(plan: DemoPlan, patch: Any, segmenter: Any) -> dict[str, Any]:
     from maqp.adapt.glmbs import GLMBSConfig
     from maqp.safety.pipeline import SafeGraspConfig, SafeGraspPipeline
@@ -771,12 +759,12 @@ def _hand_frames(plan: DemoPlan, patch: Any, progress: Progress) -> tuple[dict[s
     from maqp.evaluation.vicinity import aggregate_vicinity, grasp_distance_summary, hand_distance_map, ring_masks
     from maqp.experiments.safety_eval import (cornell_frames, frame_vicinity, hand_distance_m, synthetic_frames,
                                               unsafe_mask, wilson_interval)
-    from maqp.safety.segmentation import SegmentationPostprocess, create_segmenter
+    from maqp.safety.ground_truth import GroundTruthMask
 
     cfg = plan.config
     sc = plan.safety_config
-    holder = _FrameMask()
-    segmenter = create_segmenter("mask", fn=holder, postprocess=SegmentationPostprocess(fill_holes=False))
+    holder = GroundTruthMask(fill_holes=False, what="demo: ground-truth hand mask", error=DataError, strict_shape=True)
+    segmenter = holder.segmenter
     pipes = _pipelines(plan, patch, segmenter)
     unzeroed = _unzeroed_pipeline(plan, patch, segmenter) if int(cfg.figure_scenes) else None
     frames_fn = cornell_frames if cfg.dataset == "cornell" else synthetic_frames
