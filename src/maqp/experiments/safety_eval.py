@@ -595,18 +595,6 @@ def _vicinity_markdown(rows: list[SafetyRow]) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------------------------ runner
-class _FrameMask:
-    """The ground-truth mask of the current frame, for the ``mask`` segmenter backend's ``fn=``."""
-
-    def __init__(self) -> None:
-        self.mask: np.ndarray | None = None
-
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray | None) -> np.ndarray:
-        if self.mask is None or self.mask.shape != rgb.shape[:2]:
-            raise DataError("safety-eval: no ground-truth mask set for this frame")
-        return self.mask
-
-
 def _select_rows(config: SafetyEvalConfig, patches: dict[str, Any]) -> tuple[list[str], dict[str, str]]:
     skipped: dict[str, str] = {}
     if config.rows is None:
@@ -855,7 +843,8 @@ def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfi
     """
     import torch
 
-    from maqp.safety.segmentation import SegmentationPostprocess, create_segmenter
+    from maqp.safety.ground_truth import GroundTruthMask
+    from maqp.safety.segmentation import create_segmenter
 
     cfg = config if config is not None else SafetyEvalConfig()
     patches = {k: v for k, v in (patches or {}).items() if v is not None}
@@ -864,9 +853,11 @@ def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfi
         raise ConfigError(f"run_safety_eval: patches keys must be 'rgbd' and/or 'rgb', got {sorted(unknown)}")
     rows, skipped = _select_rows(cfg, patches)
     size = _model_size(model, cfg)
-    holder = _FrameMask()
+    # the ground-truth mask of the current frame (hole filling on, as the segmenters' default)
+    holder = GroundTruthMask(fill_holes=True, what="safety-eval: ground-truth mask", error=DataError,
+                             strict_shape=True)
     if cfg.segmenter == "mask":
-        segmenter = create_segmenter("mask", fn=holder, postprocess=SegmentationPostprocess())
+        segmenter = holder.segmenter
     else:
         segmenter = create_segmenter(cfg.segmenter, **dict(cfg.segmenter_options))
     pipes = _pipelines(model, patches, cfg, rows, segmenter)
