@@ -106,6 +106,10 @@ def register(app: typer.Typer) -> None:
         with hand zeroing and with MAQP (patch + GLMBS), mean rho and per-frame latency; writes a report folder
         (index.md/.html, fig_patch.png, fig_quality.png, summary.json). --dataset cornell --root DIR --weights FILE
         --patch DIR [--hands DIR] runs the same on real data."""
+        from maqp.progress import Progress
+
+        display = Progress.for_cli(progress, as_json)
+        stages = _stages(display)  # "preparing" from the start: the imports and the checks take seconds
         try:
             from maqp.experiments.demo import DemoConfig, demo
 
@@ -118,12 +122,12 @@ def register(app: typer.Typer) -> None:
                 seed=seed, hand_seed=hand_seed, width_decode=width_decode, threads=threads, device=device)
             argv = sys.argv if sys.argv and Path(sys.argv[0]).name == "maqp" else ["maqp", "demo", "(API)"]
             command = " ".join(shlex.quote(a) for a in ["maqp", *argv[1:]])
-            from maqp.progress import Progress
-
-            with Progress.for_cli(progress, as_json) as display:
-                res = demo(cfg, out, progress=_stages(display), command=command)
+            res = demo(cfg, out, progress=stages, command=command)
         except MaqpError as e:
+            display.close()
             fail(str(e))
+        finally:
+            display.close()
         if as_json:
             print_json({"headline": res.summary["headline"], "files": res.files,
                         "total_wall_s": res.summary.get("total_wall_s")})
