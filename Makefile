@@ -6,7 +6,7 @@ SHARED ?= $(abspath ../shared)
 # Optional extras installed by `make setup` (CI adds realsense so the SDK playback tests run).
 EXTRAS ?= dev,tensorboard
 
-.PHONY: setup demo test soak bench clean
+.PHONY: setup demo test test-fast test-parallel lint soak bench clean
 
 $(BIN)/maqp: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,19 @@ demo: setup
 
 test: setup
 	MAQP_SHARED=$${MAQP_SHARED:-$(SHARED)} $(BIN)/python -m pytest -q
+
+# The fast tier: every test not marked slow (a marker, or tests/slow_tests.txt); about a minute on 2 cores.
+test-fast: setup
+	MAQP_SHARED=$${MAQP_SHARED:-$(SHARED)} $(BIN)/python -m pytest -q -m "not slow"
+
+# Everything, in parallel (pytest-xdist from the dev extras): N=2 workers by default, N=auto for one per core.
+N ?= 2
+test-parallel: setup
+	MAQP_SHARED=$${MAQP_SHARED:-$(SHARED)} $(BIN)/python -m pytest -q -n $(N)
+
+# ruff over src/ (configuration in pyproject.toml)
+lint: setup
+	$(BIN)/ruff check src
 
 # Long safety checks, run locally (not in CI): 10,000 random cases of the hand-invariant property test and a long
 # stream soak (resident memory, p50/p99 latency).
