@@ -10,6 +10,27 @@ import torch
 
 torch.set_num_threads(min(2, os.cpu_count() or 1))
 
+#: the tests measured over ~5 s (tests/slow_tests.txt, one node id per line; an id without ``[...]`` covers every
+#: parametrisation): marked ``slow`` here, so ``pytest -m "not slow"`` (``make test-fast``) leaves them out
+_SLOW_LIST = Path(__file__).with_name("slow_tests.txt")
+
+
+def _slow_ids() -> set[str]:
+    if not _SLOW_LIST.is_file():
+        return set()
+    lines = (ln.split("#", 1)[0].strip() for ln in _SLOW_LIST.read_text(encoding="utf-8").splitlines())
+    return {ln for ln in lines if ln}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    slow = _slow_ids()
+    if not slow:
+        return
+    for item in items:
+        nodeid = item.nodeid.replace("\\", "/")
+        if nodeid in slow or nodeid.split("[", 1)[0] in slow:
+            item.add_marker(pytest.mark.slow)
+
 
 @pytest.fixture(autouse=True, scope="session")
 def _cache_dir(tmp_path_factory) -> None:
