@@ -914,7 +914,6 @@ def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfi
             rgb, depth, mask, intr, off = _pipeline_input(fr, cfg.crop)
             holder.mask = mask
             rec = {"key": fr.key, "rows": {}}
-            plain = None
             for name in rows:
                 res = pipes[name](rgb, depth, intr, key=fr.key)
                 r = _score(res, fr, off, cfg.radius_m, None)

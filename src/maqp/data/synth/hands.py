@@ -299,7 +299,7 @@ def pose_in_table(segs: list[_Seg], ells: list, pts: np.ndarray, wrist: np.ndarr
     pts_arm.append(pts_arm[-1] + back_u * upper_len)
     for k in range(len(dists) - 1):
         a, b = pts_arm[k], pts_arm[k + 1]
-        (r0w, r0t), (r1w, r1t) = rads[k], rads[k + 1]
+        (r0w, _), (r1w, _) = rads[k], rads[k + 1]
         thick_dir = cross3(b - a, cross3(up, b - a))
         thick_dir = thick_dir / max(np.linalg.norm(thick_dir), 1e-9)
         d0, d1 = dists[k], dists[k + 1]

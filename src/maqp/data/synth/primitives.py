@@ -291,7 +291,6 @@ def _cup(prim: Primitive, q0: np.ndarray, e: np.ndarray, want_normals: bool):
 
 def _rcone(prim: Primitive, q0: np.ndarray, e: np.ndarray, want_normals: bool):
     """Round cone (after I. Quilez's closed-form ray / rounded-cone intersection), for non-unit directions."""
-    n = e.shape[0]
     el = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
     rd = e / el[:, None]
     h, ra, rb = prim.h, 1.0, prim.rb
