@@ -30,7 +30,8 @@ _EXPORTS = {
     "create_dataset": "maqp.data",
 }
 
-__all__ = ["__version__", *_EXPORTS]
+__all__ = ["__version__", "SafeGrasper", "SafeGraspConfig", "load_network", "load_patch", "create_model",
+           "create_dataset", "create_segmenter"]
 
 if TYPE_CHECKING:  # pragma: no cover
     from maqp.api import SafeGrasper, create_segmenter
