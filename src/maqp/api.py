@@ -37,7 +37,8 @@ DEFAULT_ZOO_MODEL = "grconvnet_synth_rgbd_ch16"
 def create_segmenter(name: str = "default", **kwargs: Any) -> Any:
     """A hand segmenter by name (:func:`maqp.safety.segmentation.create_segmenter`): ``classical`` (skin colour +
     depth foreground, no extra dependency), ``default`` (:data:`maqp.safety.segmentation.registry.DEFAULT_SEGMENTER`),
-    ``mediapipe``, ``onnx`` (``model_path=``), ``mask`` (``array=``, ``fn=`` or ``folder=``) or ``none``. Its ``segment(rgb, depth)`` returns a bool H×W hand mask.
+    ``mediapipe``, ``onnx`` (``model_path=``), ``mask`` (``array=``, ``fn=`` or ``folder=``) or ``none``. Its
+    ``segment(rgb, depth)`` returns a bool H×W hand mask.
 
     >>> import numpy as np
     >>> seg = create_segmenter("mask", array=np.eye(4, dtype=bool))
