@@ -883,6 +883,8 @@ def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfi
         in_crop = False
         results: dict[str, Any] = {}
         for name in rows:
+            if hasattr(segmenter, "reset"):  # independent scenes: no temporal prior across frames or rows
+                segmenter.reset()
             res = pipes[name](rgb, depth, intr, key=fr.key)
             results[name] = res
             if res.hand_mask_crop is not None and res.hand_mask_crop.any():
@@ -915,6 +917,8 @@ def run_safety_eval(model: Any, patches: dict[str, Any], config: SafetyEvalConfi
             holder.mask = mask
             rec = {"key": fr.key, "rows": {}}
             for name in rows:
+                if hasattr(segmenter, "reset"):
+                    segmenter.reset()
                 res = pipes[name](rgb, depth, intr, key=fr.key)
                 r = _score(res, fr, off, cfg.radius_m, None)
                 r["hand_px_detected"] = None if res.hand_mask is None else int(res.hand_mask.sum())
