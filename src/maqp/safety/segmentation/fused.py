@@ -8,17 +8,23 @@ frame by the shared, any-pixel post-processing):
    "skeleton" of the same landmarks that is certainly hand. Landmarks may lie outside the image (a hand entering
    from the border): drawing clips them. Without MediaPipe (or with ``landmarks='off'``) the seeds are the
    skin-coloured blobs of a published rule (Chai & Ngan YCrCb, :func:`~maqp.safety.segmentation.classical.skin_mask`)
-   — the **recall-first fallback**, see below.
+   — the **recall-first fallback**, see below. ``detector_passes`` (default ``full+pad``) also runs the detector on
+   a zero-padded copy (a hand cut by the border then lies inside the image); duplicate hands are merged.
 2. **Depth gate** (when a depth map is given and at least ``min_valid_depth`` of it is valid): the support plane is
    fitted by RANSAC (:func:`~maqp.safety.segmentation.classical.fit_table_plane`); a pixel can be hand only when it
    is more than ``depth_margin_m`` above the plane **and** its above-plane component enters from the image border
-   (a hand reaches in from outside; an object stands on the table). Pixels without a depth reading count as
-   "above" (a hole is never proof of "no hand"). With depth, every above-plane component entering from the border
-   is also a seed (whatever its colour: gloves, sleeves).
+   (a hand reaches in from outside; an object stands on the table) **or** holds a seed (a landmark skeleton or a
+   skin blob: recall first, so a hand whose arm is hidden is kept; a skin-coloured object standing on the table is
+   then kept too). Pixels without a depth reading count as "above" (a hole is never proof of "no hand"). With
+   depth, every above-plane component entering from the border is also a seed (whatever its colour: gloves,
+   sleeves), and the one attached to a detected hand is added whole (the arm). The drawn landmark shapes are kept
+   even where the depth says "table" (a flat hand is thinner than a finger's margin above the table).
 3. **Growing.** OpenCV's GrabCut fits a per-frame colour model (two Gaussian mixtures) from the seeds and labels
    the pixels within ``grow_radius`` hand scales of a seed; sure-hand = the skeleton (and, in the fallback, the
    cores of the skin blobs), probably-hand = the drawn hand shape / skin blob / previous mask, probably-background =
-   the rest of the search band, background = outside the band and everything the depth gate excludes.
+   the rest of the search band, background = outside the band and everything the depth gate excludes. Without
+   depth, the drawn shape and the band stop ``forearm_length`` (0.3) hand scales beyond the wrist (colour alone
+   cannot follow a forearm reliably under sleeves and next to skin-coloured tables).
 4. **Temporal tracking** (``tracking=True``): the previous mask (dilated) is a probably-hand prior of the next
    frame; when the seeds vanish for up to ``hold_frames`` frames the previous mask is kept as it was (held).
    :meth:`reset` forgets it (between unrelated images).
@@ -28,16 +34,16 @@ frame by the shared, any-pixel post-processing):
 
 **Confidence** (:meth:`HandSegmenter.segment_result`), in ``[0, 1]``: the product of
 
-* the detector's score: MediaPipe's mean handedness score over the hands it found; in the fallback a fixed
-  ``fallback_confidence`` (a colour rule cannot tell a hand from a face or a wooden table) — unless the depth gate
-  ran, which makes the fallback a geometric test (``depth_confidence``);
-* doubt about what was left out: ``1 - min(1, doubtful_area / doubt_area_fraction)``, where the doubtful area is
-  the skin- (or, with depth, above-plane-) coloured area next to nothing that was marked and not marked itself;
-* the colour separation of the grown mask from its surroundings: ``1 - BC`` of the two colour histograms
-  (Bhattacharyya coefficient), floored at ``min_separation_confidence`` (a hand on a skin-coloured table is
-  *possible* to segment from the seeds, but less trustworthy).
+* the detector's score: MediaPipe's mean handedness score over the hands it found; without landmarks
+  ``depth_confidence`` (0.9) when the depth gate ran (a geometric test), else ``fallback_confidence`` (0.5: a
+  colour rule cannot tell a hand from a face or a wooden table); 1 for an empty mask (nothing seeded);
+* with depth, doubt about what was left out: ``1 - min(1, doubtful_area / doubt_area_fraction)``, the doubtful
+  area being the above-plane components entering from the border that lie away from the mask;
+* the colour separation of the mask from a ring around it: ``min_separation_confidence + (1 - that) · (1 - BC)``
+  (BC = Bhattacharyya coefficient of the two colour histograms).
 
-An empty mask with nothing doubtful has confidence 1 (nothing there); a held mask decays by ``hold_decay`` per frame.
+A held mask decays by ``hold_decay`` per held frame. Known limit (``results/segmentation``): on RGB-only frames
+nothing reveals a hand the detector did not find, so a miss does not lower the confidence.
 
 Fallback without MediaPipe (documented, recall first): skin blobs (after a small opening) that are at least
 ``min_blob_fraction`` of the image, each grown by GrabCut and kept whole; with depth, the above-plane border
