@@ -73,7 +73,6 @@ from maqp.safety.segmentation.base import (
     dilate_disk,
     fill_holes,
     open_disk,
-    resize_mask_any,
     resize_nearest,
 )
 from maqp.safety.segmentation.classical import SKIN_RULES, depth_foreground, fit_table_plane, skin_mask

@@ -20,11 +20,10 @@ history, held-out metrics), ``model.onnx`` (fixed input ``1×3×H×W``, output `
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
