@@ -236,7 +236,9 @@ def _mcnemar(a: list[bool], b: list[bool]) -> dict[str, Any]:
 
 
 def section_stream(models: list[str], frames: int, seed: int, reuse: int, iou: float, shift: float,
-                   radius_m: float) -> dict[str, Any]:
+                   radius_m: float, per_frame_from: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``per_frame_from``: the ``stream`` results of an earlier run on the same stream (seed, frames): arm A is not
+    run again, its per-frame records are paired with this run's arm B, and its figures are those of that run."""
     from maqp.safety.sources import create_source
 
     out: dict[str, Any] = {}
@@ -260,8 +262,8 @@ def section_stream(models: list[str], frames: int, seed: int, reuse: int, iou: f
             with create_source(f"synthetic:{seed}", num_frames=frames) as src:
                 for i, fr in enumerate(src):
                     gt_a.frame = gt_b.frame = fr
-                    jobs = ["a", "b", "bare"]
-                    jobs = jobs[i % 3:] + jobs[:i % 3]
+                    jobs = ["a", "b", "bare"] if per_frame_from is None else ["b", "bare"]
+                    jobs = jobs[i % len(jobs):] + jobs[:i % len(jobs)]
                     for j in jobs:
                         if j == "bare":
                             bare_t.append(_timed(bare))
@@ -288,7 +290,14 @@ def section_stream(models: list[str], frames: int, seed: int, reuse: int, iou: f
                     "amortised_ratio": float(np.mean(tot)) / base, "median_ratio": float(np.median(tot)) / base,
                     "adapt_refreshes": sum(1 for r in recs if r["glmbs"]),
                     "adapt_reused": sum(1 for r in recs if r["adapt"] == "reused")}
-        a, b = agg(rec_a), agg(rec_b)
+        b = agg(rec_b)
+        if per_frame_from is None:
+            a = agg(rec_a)
+        else:  # arm A of the earlier run: its records and its own ratios
+            a = dict(per_frame_from[name]["per_frame"], from_earlier_run=True)
+            rec_a = per_frame_from[name]["frames_detail"]["per_frame"]
+            if len(rec_a) != len(rec_b):
+                raise SystemExit(f"--per-frame-from: {len(rec_a)} frames there, {len(rec_b)} here")
         both_q = [(x["qacc"], y["qacc"]) for x, y in zip(rec_a, rec_b) if x["qacc"] is not None and
                   y["qacc"] is not None]
         paired: dict[str, Any] = {"unsafe": _mcnemar([r["unsafe"] for r in rec_a], [r["unsafe"] for r in rec_b]),
@@ -401,6 +410,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--radius-m", type=float, default=0.02)
     ap.add_argument("--threads", type=int, default=1, help="torch threads for ratios/stream (run: torch default)")
     ap.add_argument("--run-segmenter", default="gt", help="gt (the replay's masks) | classical")
+    ap.add_argument("--per-frame-from", type=Path, default=None,
+                    help="stream section: pair arm B with arm A of this earlier --json (same --seed/--frames)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     from maqp.models.execution import cpu_model
@@ -421,8 +432,10 @@ def main(argv: list[str] | None = None) -> int:
             if sec == "ratios":
                 r = section_ratios(models, args.repeats, args.seed)
             elif sec == "stream":
+                earlier = None if args.per_frame_from is None else \
+                    json.loads(args.per_frame_from.read_text())["stream"]["results"]
                 r = section_stream(models, args.frames, args.seed, args.reuse_every, args.reuse_iou,
-                                   args.reuse_shift_px, args.radius_m)
+                                   args.reuse_shift_px, args.radius_m, earlier)
             else:
                 ap.error(f"unknown section {sec!r}")
         res[sec] = {"threads": torch.get_num_threads(), "load_before": load0, "load_after": load_avg(),
