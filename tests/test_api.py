@@ -117,3 +117,16 @@ def test_readme_python_api_example_runs_unchanged(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "status" in out.stdout, out.stdout
+
+
+def test_safe_grasper_with_explicit_weights_patch_and_segmenter() -> None:
+    from maqp.errors import ConfigError
+    from maqp.zoo import zoo_patch_path, zoo_path
+
+    g = maqp.SafeGrasper(weights=zoo_path("ggcnn2_synth_rgbd"), patch=zoo_patch_path("ggcnn2_synth_rgbd"),
+                         segmenter="classical")
+    assert g.patch_path == zoo_patch_path("ggcnn2_synth_rgbd") and type(g.segmenter).__name__ == "ClassicalSegmenter"
+    with pytest.raises(ConfigError, match="patch"):  # a patch trained for another network is refused
+        maqp.SafeGrasper(weights="zoo:ggcnn_synth_rgbd", patch=zoo_patch_path("ggcnn2_synth_rgbd"), segmenter=None)
+    with pytest.raises(ConfigError, match="SafeGraspConfig"):
+        maqp.SafeGrasper("zoo:ggcnn2_synth_rgbd", segmenter=None, config={"protection": "zero"})  # type: ignore[arg-type]
