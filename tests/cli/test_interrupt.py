@@ -1,6 +1,5 @@
 """Ctrl-C during ``maqp train`` / ``maqp patch train`` (issue 19): the message, the saved step, the printed resume
-command, and a resume that continues from that step (losing no completed step, ending where an uninterrupted run
-ends); a second Ctrl-C exits at once."""
+command, and a resume that continues from that step (losing no completed step); a second Ctrl-C exits at once."""
 
 from __future__ import annotations
 
@@ -43,10 +42,7 @@ def test_ctrl_c_in_train_saves_the_step_and_resume_continues_from_it(tmp_path):
     assert r2.rc == 0, r2.text[-2000:]
     s2 = _summary(r2.text)
     assert s2["start_step"] == step and s2["steps"] == 80 and not s2["interrupted"]
-    # bit-exact: the same weights as a run never interrupted
-    r3 = run_on_pty([*args[:-1], str(tmp_path / "straight"), "--no-progress"], timeout_s=240)
-    assert r3.rc == 0
-    assert _summary(r3.text)["weights_sha256"] == s2["weights_sha256"]
+    # (that such a resume ends bit-exactly where an uninterrupted run ends: tests/train/test_cli.py)
 
 
 @pytest.mark.slow

@@ -44,12 +44,17 @@ def _commands(tmp, net):
         "safety-eval": ["safety-eval", "--weights", "zoo:ggcnn2_synth_rgbd", "--patch", PATCH, "--dataset",
                         "synthetic", "--num", "2", "--rows", "zero,maqp_glmbs", "--no-hand-free", "--threads", "1"],
         "zoo evaluate": ["zoo", "evaluate", "ggcnn2_synth_rgbd", "--num", "2", "--sets", "single,hands"],
+        "demo": ["demo", "--model", "ggcnn2_synth_rgbd", "--num-scenes", "2", "--num-hand-scenes", "2",
+                 "--qacc-images", "1", "--qacc-scales", "1", "--figure-scenes", "1", "--threads", "1",
+                 "--out", str(tmp / "demo")],
     }
 
 
 @pytest.mark.slow
-def test_every_long_command_shows_progress_on_a_terminal(tmp_path, tiny_net):
+def test_every_long_command_shows_progress_on_a_terminal(tmp_path, tiny_net, only=None):
     for name, args in _commands(tmp_path, tiny_net).items():  # in order: patch evaluate reads patch train's output
+        if only is not None and name not in only:
+            continue
         r = run_on_pty(args, timeout_s=240)
         first, gap = r.gaps()
         assert r.rc == 0, (name, r.text[-2000:])
