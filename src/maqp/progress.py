@@ -78,7 +78,7 @@ class Progress:
     def for_cli(cls, progress: bool = True, as_json: bool = False, **kw: Any) -> "Progress":
         """The display of a command: off with ``--no-progress``; with ``--json`` only the live bar on a terminal
         (stderr; stdout keeps the one JSON object), no lines in a log file; otherwise :func:`progress_mode`."""
-        mode = progress_mode(progress)
+        mode = progress_mode(progress, kw.get("stream"))
         if as_json and mode == "lines":
             mode = "off"
         return cls(mode=mode, **kw)
