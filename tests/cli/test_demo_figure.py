@@ -4,6 +4,7 @@ zeroing, on one raw-quality colour scale; the first error of a Cornell demo name
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from maqp.cli.main import build_app
@@ -17,6 +18,7 @@ def _png(path):
     return np.asarray(Image.open(path).convert("RGB"))
 
 
+@pytest.mark.slow
 def test_quality_figure_shows_the_map_before_zeroing(tmp_path):
     s = 64
     rgb = np.full((s, s, 3), 128, np.uint8)
