@@ -6,7 +6,9 @@ Writes into ``--out``::
     results.jsonl       one JSON object per frame: status, grasp (pixel, angle, width, 3-D point), rho, flags,
                         per-stage timings (seconds); a source error frame is a line with status 'source_error'
     video.mp4           when an H.264 encoder is available (imageio-ffmpeg or an ffmpeg binary), else video.gif
-    summary.json        frames, status counts, median latency per stage, settings
+    summary.json        frames, status counts, median latency per stage, fps and end-to-end latency (median,
+                        p95), settings (with the execution variant chosen by --precision and its probe figures,
+                        and the temporal-reuse counts)
 
 Headless by default; ``--show`` opens a matplotlib window when a display exists.
 
