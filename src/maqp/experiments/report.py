@@ -342,13 +342,16 @@ def report_blocks(summary: dict[str, Any], files: dict[str, str]) -> list[Block]
               "normalised input space (RGB: the values that replace x/255 − mean; depth: metres relative to the "
               "crop's mean depth)."),
         ("img", files.get("fig_patch", "fig_patch.png"), "RGB and depth patch pair"),
-        ("p", "**Quality maps before and after protection**: per row one hand scene — the network's view with the "
+        ("p", "**Quality maps: plain, with the patch, after zeroing**: per row one hand scene — the network's view with the "
               "hand outlined (cyan) and the grasps of the plain network (red) and MAQP (green); the view with the "
               "RGB patch revealed through the hand (the patch's colours as in the patch figure; the network sees the "
-              "patch values there and x/255 − mean elsewhere); the clean quality map with the plain grasp; the protected map "
-              "(patch + GLMBS, hand zeroed) with MAQP's grasp. Scenes where the plain network grasped unsafely are "
-              "shown first."),
-        ("img", files.get("fig_quality", "fig_quality.png"), "quality maps: plain, with the patch before zeroing, after zeroing"),
+              "patch values there and x/255 − mean elsewhere); then three quality maps on one colour scale: the "
+              "plain network's with its grasp, MAQP's (patch + GLMBS) *before* the hand is zeroed — where the patch "
+              "pulls the quality, on the hand vs off it — and MAQP's after zeroing with its grasp. The colour bar is "
+              "the raw network quality (smoothed output, not clipped to 1); the ring maxima in the titles are of the "
+              "min–max normalised map. Scenes where the plain network grasped unsafely are shown first."),
+        ("img", files.get("fig_quality", "fig_quality.png"),
+         "quality maps: plain, with the patch before zeroing, after zeroing"),
         ("h2", "Q-ACC by patch scale"),
         ("table", ["scale", "Q-ACC pasted", "Q-ACC after PQGD"],
          [[f"{s['scale']:.3f}", _pct(s["qacc_per_image"]), _pct(s["qacc_pqgd_per_image"])]
