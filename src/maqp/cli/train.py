@@ -23,7 +23,8 @@ _HELP = (
     "Ctrl-C stops cleanly: the current step finishes, the resume state is saved (atomically) and the command "
     "that continues the run is printed (exit 130); a second Ctrl-C exits at once.\n\n"
     "--resume continues a stopped or killed run bit-exactly: only --out is needed, other options must match the "
-    "saved run except --epochs, --device, --num-workers, --checkpoint-every, --val-batch-size and --quiet.\n\n"
+    "saved run except --epochs, --device, --num-workers, --checkpoint-every, --val-batch-size, --quiet and "
+    "--progress.\n\n"
     "Several processes / GPUs / nodes: torchrun --nproc_per_node=N -m maqp.train --arch ... --out ... "
     "(gloo on CPU, nccl on CUDA; --batch-size is per process)."
 )
