@@ -7,6 +7,7 @@ function-level (lazy) ones included, apart from the lazy edges listed in :data:`
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "maqp"
@@ -28,7 +29,8 @@ def _module(f: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _graph(module_level: bool) -> dict[str, dict[str, set[str]]]:
+@functools.lru_cache(maxsize=2)
+def _parsed_graph(module_level: bool) -> dict[str, dict[str, set[str]]]:
     g: dict[str, dict[str, set[str]]] = {}
     for f in sorted(SRC.rglob("*.py")):
         if f.name == "__main__.py":  # an entry point (python -m maqp.train) may call the CLI
@@ -48,6 +50,11 @@ def _graph(module_level: bool) -> dict[str, dict[str, set[str]]]:
                 if u and v and v != u:
                     g.setdefault(u, {}).setdefault(v, set()).add(str(f.relative_to(SRC.parent)))
     return g
+
+
+def _graph(module_level: bool) -> dict[str, dict[str, set[str]]]:
+    """The graph (a copy: callers may drop edges), parsed once per session."""
+    return {a: {b: set(f) for b, f in e.items()} for a, e in _parsed_graph(module_level).items()}
 
 
 def _cycles(g: dict[str, dict[str, set[str]]]) -> list[list[str]]:
