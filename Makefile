@@ -26,7 +26,7 @@ demo: setup
 test: setup
 	MAQP_SHARED=$${MAQP_SHARED:-$(SHARED)} $(BIN)/python -m pytest -q
 
-# The fast tier: every test not marked slow (a marker, or tests/slow_tests.txt); about a minute on 2 cores.
+# The fast tier: every test not marked slow (a marker, or tests/slow_tests.txt; how it was measured is noted there).
 test-fast: setup
 	MAQP_SHARED=$${MAQP_SHARED:-$(SHARED)} $(BIN)/python -m pytest -q -m "not slow"
 
