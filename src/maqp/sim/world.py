@@ -307,7 +307,7 @@ class DRDWorld:
             self.model = m = mujoco.MjModel.from_xml_string(self.xml)
         except Exception as e:  # pragma: no cover - a bug in build_mjcf
             raise SimulationError(f"MuJoCo rejected the generated scene: {e}") from e
-        self.data = d = mujoco.MjData(m)
+        self.data = mujoco.MjData(m)
         self._scratch = mujoco.MjData(m)
         name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
         G, B, J, A = mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, \
