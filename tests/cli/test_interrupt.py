@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import select
 import signal
 import subprocess
 import sys
@@ -84,14 +85,20 @@ def test_a_second_ctrl_c_exits_at_once(cli):
     p = _sleeper(cli)
     assert p.stdout.readline().strip() == "ready"
     p.send_signal(signal.SIGINT)
-    time.sleep(0.5)
+    # Wait until the child has handled the first SIGINT: two SIGINTs still pending together would merge into one
+    # (seen on a loaded machine, where the child was not scheduled within 0.5 s).
+    first, deadline = "", time.monotonic() + 30
+    while "finishing the sleep" not in first and time.monotonic() < deadline:
+        if select.select([p.stderr], [], [], 0.5)[0]:  # unbuffered read: a readline could hide a line in a buffer
+            first += os.read(p.stderr.fileno(), 4096).decode()
+    assert "finishing the sleep" in first
+    time.sleep(0.2)
     assert p.poll() is None  # the first one only asks
     t = time.monotonic()
     p.send_signal(signal.SIGINT)
     rc = p.wait(timeout=10)
     assert time.monotonic() - t < 5
-    err = p.stderr.read()
-    assert "finishing the sleep" in err
+    err = first + p.stderr.read()
     if cli:  # under maqp: exit 130 at once
         assert rc == 130 and "second Ctrl-C" in err
     else:  # from Python (a notebook kernel must survive): KeyboardInterrupt, as Ctrl-C always gives
