@@ -74,7 +74,10 @@ def test_ctrl_c_in_patch_train_saves_the_step_and_resume_continues_from_it(tmp_p
 
 def _sleeper(cli: bool) -> subprocess.Popen:
     code = ("import signal, time\nfrom maqp.interrupt import GracefulInterrupt\n"
-            + ("signal.signal(signal.SIGINT, lambda s, f: None)\n" if cli else "")  # the CLI's own handler
+            # the CLI's own handler, or Python's default one (a child started from a background job inherits
+            # SIGINT ignored, and Python then installs no KeyboardInterrupt handler)
+            + ("signal.signal(signal.SIGINT, lambda s, f: None)\n" if cli
+               else "signal.signal(signal.SIGINT, signal.default_int_handler)\n")
             + "with GracefulInterrupt('the sleep') as g:\n    print('ready', flush=True)\n    time.sleep(60)\n")
     return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})

@@ -78,8 +78,10 @@ def test_tiny_training_run_writes_weights_onnx_and_card(tmp_path):
     cfg = SegTrainConfig(input_size=(32, 48), width=4, synthetic_scenes=0, folder=str(root), folder_repeat=2,
                          epochs=2, batch_size=4, threads=1)
     meta = train_segmenter(cfg, out)
-    for name in ("model.safetensors", "model.json", "model.onnx", "MODEL_CARD.md"):
+    for name in ("model.safetensors", "model.json", "MODEL_CARD.md"):
         assert (out / name).is_file(), name
+    # the ONNX export needs the onnx package (the `onnx` extra); without it training still writes the rest
+    assert (out / "model.onnx").is_file() == (importlib.util.find_spec("onnx") is not None)
     side = json.loads((out / "model.json").read_text())
     assert side["architecture"] == "TinyHandUNet" and len(side["history"]) == 2
     assert meta["n_train_samples"] == 6

@@ -21,6 +21,7 @@ history, held-out metrics), ``model.onnx`` (fixed input ``1×3×H×W``, output `
 from __future__ import annotations
 
 import math
+import importlib.util
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -326,9 +327,14 @@ def train_segmenter(cfg: SegTrainConfig, out: str | Path, progress: Callable[[st
             "val_synthetic": val_metrics, "train_seconds": time.perf_counter() - t0,
             "parameters": int(sum(p.numel() for p in model.parameters()))}
     save_weights(out / "model.safetensors", model.state_dict(), meta)
-    export_onnx(model, out / "model.onnx", size)
+    written = [out / "model.safetensors"]
+    if importlib.util.find_spec("onnx") is not None:  # torch's exporter needs the onnx package
+        written.append(export_onnx(model, out / "model.onnx", size))
+    else:
+        say("onnx is not installed: model.onnx not written (pip install 'maqp[onnx]', then train again to export)")
     (out / "MODEL_CARD.md").write_text(model_card(meta))
-    say(f"wrote {out / 'model.safetensors'}, {out / 'model.onnx'}, {out / 'MODEL_CARD.md'}")
+    written.append(out / "MODEL_CARD.md")
+    say("wrote " + ", ".join(str(w) for w in written))
     return meta
 
 
