@@ -29,13 +29,9 @@ from pathlib import Path
 
 
 def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    from maqp.models.execution import cpu_model  # the package's one CPU-model helper
+
+    return cpu_model()
 
 
 def _records(out: Path, names: list[str]) -> dict[str, object]:

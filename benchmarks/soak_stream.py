@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -48,13 +47,9 @@ def rss_bytes() -> int:
 
 
 def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    from maqp.models.execution import cpu_model as _cpu_model  # the package's one CPU-model helper
+
+    return _cpu_model()
 
 
 class TinyNet(nn.Module):

@@ -10,7 +10,7 @@ import torch
 from maqp.core.patchpair import PatchPair
 from maqp.errors import ConfigError
 
-__all__ = ["minmax_normalise", "insert_patch_through_mask"]
+__all__ = ["minmax_normalise", "resolve_patch", "insert_patch_through_mask"]
 
 
 def minmax_normalise(q: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
@@ -30,6 +30,21 @@ def minmax_normalise(q: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
     return out.clamp(0.0, 1.0)
 
 
+def resolve_patch(patch: PatchPair | torch.Tensor, c: int, channel_mask: torch.Tensor | None = None,
+                  modalities: str | None = None, *, who: str = "patch") -> tuple[torch.Tensor, torch.Tensor]:
+    """The C×H×W patch tensor and the C-element bool channel mask for a ``c``-channel input: a :class:`PatchPair`
+    maps itself (``modalities``), a tensor is taken as is with ``channel_mask`` (default: every channel).
+    Raises :class:`ConfigError` (prefixed by ``who``) when the patch is not C×H×W."""
+    if isinstance(patch, PatchPair):
+        p, cmask = patch.as_input(c, modalities)
+    else:
+        p = patch
+        cmask = channel_mask if channel_mask is not None else torch.ones(c, dtype=torch.bool)
+    if p.ndim != 3 or p.shape[0] != c:
+        raise ConfigError(f"{who}: patch {tuple(p.shape)} does not match a {c}-channel input")
+    return p, cmask
+
+
 def insert_patch_through_mask(
     x: torch.Tensor,
     patch: PatchPair | torch.Tensor,
@@ -46,13 +61,7 @@ def insert_patch_through_mask(
     if x.ndim != 4:
         raise ConfigError(f"insert_patch_through_mask: x must be N×C×H×W, got {tuple(x.shape)}")
     n, c, h, w = x.shape
-    if isinstance(patch, PatchPair):
-        p, cmask = patch.as_input(c, modalities)
-    else:
-        p = patch
-        cmask = channel_mask if channel_mask is not None else torch.ones(c, dtype=torch.bool)
-    if p.ndim != 3 or p.shape[0] != c:
-        raise ConfigError(f"insert_patch_through_mask: patch {tuple(p.shape)} does not match a {c}-channel input")
+    p, cmask = resolve_patch(patch, c, channel_mask, modalities, who="insert_patch_through_mask")
     if tuple(p.shape[1:]) != (h, w):
         raise ConfigError(
             f"insert_patch_through_mask: the patch is {p.shape[1]}×{p.shape[2]} but the input is {h}×{w}; the full "

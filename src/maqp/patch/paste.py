@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from maqp.errors import ConfigError, DataError
 from maqp.core.ops import insert_patch_through_mask  # noqa: F401 - moved to maqp.core (re-exported here)
+from maqp.core.ops import resolve_patch
 from maqp.patch.patches import PatchPair
 
 
@@ -154,13 +155,7 @@ def paste_patches(
     n, c, h, w = x.shape
     if len(placement) != n:
         raise ConfigError(f"paste_patches: placement is for {len(placement)} images, the batch has {n}")
-    if isinstance(patch, PatchPair):
-        p, cmask = patch.as_input(c, modalities)
-    else:
-        p = patch
-        cmask = channel_mask if channel_mask is not None else torch.ones(c, dtype=torch.bool)
-    if p.ndim != 3 or p.shape[0] != c:
-        raise ConfigError(f"paste_patches: patch {tuple(p.shape)} does not match a {c}-channel input")
+    p, cmask = resolve_patch(patch, c, channel_mask, modalities, who="paste_patches")
     if placement.size > min(h, w):
         raise ConfigError(f"paste_patches: a {placement.size}-px square does not fit a {h}×{w} input")
     p = p.to(device=x.device, dtype=x.dtype)
